@@ -1,0 +1,42 @@
+# The two-command promise: `make book` and `make test` each set up .venv from environment.lock
+# when it is missing (or the lock changed), then do their job.
+
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.carrl-installed
+CACHE  := $(CURDIR)/.cache
+
+# Keep tools from writing into the home folder, and matplotlib headless.
+export MPLBACKEND         := Agg
+export MPLCONFIGDIR       := $(CACHE)/matplotlib
+export IPYTHONDIR         := $(CACHE)/ipython
+export JUPYTER_CONFIG_DIR := $(CACHE)/jupyter/config
+export JUPYTER_DATA_DIR   := $(CACHE)/jupyter/data
+export JUPYTER_RUNTIME_DIR:= $(CACHE)/jupyter/runtime
+export SB3_LOGDIR         := $(CACHE)/sb3
+export PYDEVD_DISABLE_FILE_VALIDATION := 1
+
+.PHONY: env test lint book figures train bench clean
+
+env: $(STAMP)
+
+$(STAMP): environment.lock pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -r environment.lock
+	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
+	$(PY) -m pip check
+	touch $(STAMP)
+
+lint: $(STAMP)
+	$(PY) -m ruff check .
+
+test: $(STAMP) lint
+	$(PY) -m pytest -q
+
+book: $(STAMP)
+	$(VENV)/bin/jupyter-book build --warningiserror --keep-going book
+
+clean:
+	rm -rf book/_build book/_generated build .pytest_cache .ruff_cache
