@@ -35,8 +35,24 @@ lint: $(STAMP)
 test: $(STAMP) lint
 	$(PY) -m pytest -q
 
+# Execute every notebook (jupytext -> papermill, quick mode) into book/_generated, then build
+# the book into book/_build/html. A failing notebook fails the build.
 book: $(STAMP)
-	$(VENV)/bin/jupyter-book build --warningiserror --keep-going book
+	$(PY) tools/build_book.py --mode quick
+
+# The same with the paper's protocol (5 seeds x 100 episodes per point): make figures FULL=1
+figures: $(STAMP)
+	$(PY) tools/build_book.py --mode $(if $(FULL),full,quick)
+
+# Retrain the shipped models (models/*.zip + CSV logs + JSON run records) with their configs'
+# seeds. `make train STEPS=2000` is a quick smoke run; it writes to .cache/train-smoke instead of
+# models/ unless TRAIN_OUT is given.
+STEPS     ?=
+TRAIN_OUT ?= $(if $(STEPS),$(CACHE)/train-smoke,models)
+
+train: $(STAMP)
+	$(PY) -m carrl.train cartpole $(if $(STEPS),--steps $(STEPS)) --out $(TRAIN_OUT)
+	$(PY) -m carrl.train collision-avoidance $(if $(STEPS),--steps $(STEPS)) --out $(TRAIN_OUT)
 
 clean:
 	rm -rf book/_build book/_generated build .pytest_cache .ruff_cache

@@ -7,3 +7,4 @@ execute:
 sphinx:
   config:
     html_show_copyright: false
+    numfig: false  # our figure captions cite the paper's figure numbers; ours would clash

@@ -1,0 +1,135 @@
+"""Random two-agent test cases in the reference env's style (REFERENCE.md section 2).
+
+A case is a ``(2, 6)`` array, rows ``[sx, sy, gx, gy, pref_speed, radius]``, row 0 = RL agent,
+row 1 = other agent. Radii are uniform in [0.2, 0.8] m; preferred speeds in [0.5, 1.5] m/s (the
+larger of two uniform draws, as the reference generator does). 15 % are head-on swaps, 15 %
+"circle" cases (start and goal diametrically opposite on a circle), the rest random starts and
+goals in a +-3.5 m square, rejecting starts or goals closer than ``r0 + r1 + 0.2`` and pairs whose
+straight-line paths at preferred speed never come within that distance (no conflict to resolve).
+
+Cases are drawn one after another from one ``numpy.random.default_rng(seed)``, so the i-th
+episode after ``env.reset(seed=s)`` is ``test_cases(i + 1, s)[i]``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["CASE_KINDS", "draw_case", "paths_conflict", "test_cases"]
+
+RADIUS_RANGE = (0.2, 0.8)
+SPEED_RANGE = (0.5, 1.5)
+HALF_SIDE = 3.5
+MIN_START_GOAL = 1.0
+MAX_START_GOAL = 7.0
+CLEARANCE = 0.2  # the reference env's "getting close" range
+SWAP_FRACTION = 0.15
+CIRCLE_FRACTION = 0.15
+CASE_KINDS = ("swap", "circle", "random")
+_MAX_TRIES = 100_000
+_BLOCK = 32  # candidates checked at once (fixed: it shapes the random stream)
+
+
+def _segment_min_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Smallest norm of ``a + s (b - a)`` over s in [0, 1], row-wise for (k, 2) arrays."""
+    d = b - a
+    dd = np.sum(d * d, axis=-1)
+    s = np.clip(-np.sum(a * d, axis=-1) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
+    return np.linalg.norm(a + s[..., None] * d, axis=-1)
+
+
+def paths_conflict(cases: np.ndarray, clearance: float = CLEARANCE) -> np.ndarray:
+    """Whether two agents moving straight to their goals at preferred speed come too close.
+
+    ``cases`` (k, 2, 6) or (2, 6). Each agent stops at its goal. Too close means a centre
+    distance below ``r0 + r1 + clearance`` at some time: such a case needs avoiding, so it is
+    kept. Returns bool (k,) (or a bool for one case).
+    """
+    arr = np.asarray(cases, dtype=np.float64)
+    single = arr.ndim == 2
+    arr = arr[None] if single else arr
+    start, goal, speed = arr[:, :, 0:2], arr[:, :, 2:4], arr[:, :, 4]
+    t_end = np.linalg.norm(goal - start, axis=-1) / speed  # (k, 2)
+
+    def rel(t: np.ndarray) -> np.ndarray:
+        frac = np.minimum(t[:, None] / np.where(t_end > 0, t_end, 1.0), 1.0)
+        p = start + frac[..., None] * (goal - start)
+        return p[:, 1] - p[:, 0]
+
+    t1, t2 = t_end.min(axis=1), t_end.max(axis=1)
+    r0, r1, r2 = rel(np.zeros_like(t1)), rel(t1), rel(t2)
+    dmin = np.minimum(_segment_min_dist(r0, r1), _segment_min_dist(r1, r2))
+    out = dmin < arr[:, 0, 5] + arr[:, 1, 5] + clearance
+    return bool(out[0]) if single else out
+
+
+def _radius_speed(rng: np.random.Generator) -> tuple[float, float]:
+    radius = rng.uniform(*RADIUS_RANGE)
+    speed = max(rng.uniform(*SPEED_RANGE), rng.uniform(*SPEED_RANGE))
+    return speed, radius
+
+
+def draw_case(rng: np.random.Generator) -> tuple[np.ndarray, str]:
+    """Draw one case ``(2, 6)`` and its kind ("swap", "circle" or "random") from ``rng``."""
+    case = np.zeros((2, 6))
+    for i in range(2):
+        case[i, 4], case[i, 5] = _radius_speed(rng)
+    u = rng.random()
+    if u < SWAP_FRACTION:
+        d = rng.uniform(1.5, 3.5)
+        case[0, 0:4] = (-d, 0.0, d, 0.0)
+        case[1, 0:4] = (d, 0.0, -d, 0.0)
+        return case, "swap"
+    if u < SWAP_FRACTION + CIRCLE_FRACTION:
+        r = rng.uniform(1.0, 3.0)
+        min_sep = case[0, 5] + case[1, 5] + CLEARANCE
+        for _ in range(_MAX_TRIES):
+            angles = rng.uniform(-np.pi, np.pi, size=2)
+            starts = r * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+            if np.linalg.norm(starts[0] - starts[1]) >= min_sep:
+                break
+        else:  # pragma: no cover - needs r < min_sep / 2, impossible for these ranges
+            raise RuntimeError("could not place a circle case")
+        case[:, 0:2] = starts
+        case[:, 2:4] = -starts
+        return case, "circle"
+    case[0, 0:4] = _start_goal(rng, 1)[0]
+    min_sep = case[0, 5] + case[1, 5] + CLEARANCE
+    for _ in range(_MAX_TRIES // _BLOCK):
+        cand = np.repeat(case[None], _BLOCK, axis=0)
+        cand[:, 1, 0:4] = _start_goal(rng, _BLOCK)
+        ok = (
+            (np.linalg.norm(cand[:, 1, 0:2] - case[0, 0:2], axis=1) >= min_sep)
+            & (np.linalg.norm(cand[:, 1, 2:4] - case[0, 2:4], axis=1) >= min_sep)
+            & paths_conflict(cand)
+        )
+        if ok.any():
+            return cand[int(np.argmax(ok))], "random"
+    raise RuntimeError("could not draw a random case")  # pragma: no cover
+
+
+def _start_goal(rng: np.random.Generator, k: int) -> np.ndarray:
+    """``k`` rows ``[sx, sy, gx, gy]`` in the square, start-to-goal within the length range."""
+    out = np.empty((0, 4))
+    while len(out) < k:
+        cand = rng.uniform(-HALF_SIDE, HALF_SIDE, size=(max(k, _BLOCK), 4))
+        length = np.linalg.norm(cand[:, 2:4] - cand[:, 0:2], axis=1)
+        cand = cand[(length >= MIN_START_GOAL) & (length <= MAX_START_GOAL)]
+        out = np.concatenate([out, cand])
+    return out[:k]
+
+
+def test_cases(n: int, seed: int) -> np.ndarray:
+    """``n`` reproducible test cases, shape ``(n, 2, 6)``, from ``default_rng(seed)``."""
+    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
+        raise ValueError(f"n must be a non-negative integer, got {n!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
+        raise ValueError(f"seed must be an integer, got {seed!r}")
+    rng = np.random.default_rng(seed)
+    out = np.empty((n, 2, 6))
+    for i in range(n):
+        out[i] = draw_case(rng)[0]
+    return out
+
+
+test_cases.__test__ = False  # not a pytest test, despite its name

@@ -1,0 +1,99 @@
+# ---
+# jupyter:
+#   jupytext:
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # Training the nominal DQNs
+#
+# CARRL is an add-on at execution time: it needs a trained Deep Q-Network and never changes it.
+# This page shows how the two shipped models (`models/collision_avoidance_dqn.zip` and
+# `models/cartpole_dqn.zip`) learned, from the CSV logs written during training
+# (`python -m carrl.train NAME`, `make train`). Nothing is retrained here, in any mode.
+#
+# The paper's collision-avoidance DQN: non-dueling, 2 hidden layers of 64 units, learning rate
+# 2.05e-4, epsilon-greedy exploration over the first 49.7 % of training down to 0.054852, replay
+# buffer 152e3, 4e5 steps, target network updated every 1e4 steps. Its CartPole DQN has 2 hidden
+# layers of 4 units and reached a reward of 199 (of at most 200) without noise.
+
+# %% tags=["parameters"]
+mode = "quick"
+out_dir = "book/_generated"
+models_dir = "models"
+
+# %%
+# %matplotlib inline
+import json
+from pathlib import Path
+
+import pandas as pd
+from IPython.display import Markdown, display
+
+from carrl.plots import save_figure, training_curves
+from carrl.train import CONFIGS
+
+if mode not in ("smoke", "quick", "full"):
+    raise ValueError(f"unknown mode {mode!r}")
+models = Path(models_dir)
+logs, records = {}, {}
+for name in ("collision-avoidance", "cartpole"):
+    stem = CONFIGS[name].stem
+    logs[name] = pd.read_csv(models / f"{stem}_training_log.csv")
+    record_path = models / f"{stem}_training.json"
+    records[name] = json.loads(record_path.read_text()) if record_path.is_file() else {}
+
+# %% [markdown]
+# ## The training runs
+#
+# Configuration, seed and wall time of each run on the machine that trained it, from the JSON
+# record written beside each model (the model cards `models/*.md` have the evaluation numbers).
+
+# %%
+rows = []
+for name, record in records.items():
+    config = CONFIGS[name]
+    rows.append(
+        {
+            "model": name,
+            "hidden layers": " x ".join(str(width) for width in config.net_arch),
+            "learning rate": config.dqn["learning_rate"],
+            "steps": record.get("total_timesteps", int(logs[name]["timesteps"].max())),
+            "episodes": len(logs[name]),
+            "seed": record.get("seed", config.seed),
+            "wall time (min)": round(record["wall_time_s"] / 60, 1) if record else None,
+            "steps/s": record.get("steps_per_s"),
+        }
+    )
+display(pd.DataFrame(rows).set_index("model"))
+
+# %% [markdown]
+# ## Learning curves
+#
+# Rolling means over the last 100 training episodes (exploration still on, so they understate the
+# greedy policy). Collision avoidance: the goal rate rises and the collision rate falls as the
+# exploration rate decays; CartPole: the episode reward approaches the 200-step cap.
+
+# %%
+fig = training_curves(logs)
+save_figure(fig, out_dir, "02_training_curves")
+fig
+
+# %%
+final = {name: log.tail(100) for name, log in logs.items()}
+ca, cp = final["collision-avoidance"], final["cartpole"]
+display(
+    Markdown(
+        f"Over the last 100 training episodes the collision-avoidance agent reached its goal in "
+        f"**{ca['reached_goal'].mean():.0%}** and collided in **{ca['collided'].mean():.0%}** of "
+        f"the episodes (with exploration rate {ca['exploration_rate'].iloc[-1]:.3f}); the CartPole "
+        f"agent balanced for **{cp['reward'].mean():.0f}** steps on average (paper: 199 for the "
+        f"greedy policy). The greedy evaluation numbers are in the model cards."
+    )
+)

@@ -1,0 +1,143 @@
+# ---
+# jupyter:
+#   jupytext:
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # Robustness vs ε under attacks and noise (Fig. 3)
+#
+# The paper's main result. The other agent's observed position is perturbed, either by the
+# targeted fast gradient sign attack FGST on the nominal network (magnitude `eps_adv`: the
+# observation is pushed to the corner of the `eps_adv` box that makes the nominally worst action
+# look best) or by uniform noise `U[-sigma, sigma]`. CARRL with robustness radius ε acts on
+# certified lower bounds over the ε-box around what it observes; ε = 0 is the nominal DQN.
+#
+# The paper (Fig. 3, 5 seeds x 100 episodes per point): *collisions fall as ε grows* under every
+# perturbation; *the reward rises for ε below about 0.1-0.2 m and drops beyond*, where the agent
+# becomes so cautious that it "runs away" and times out; the gain is largest under the strongest
+# perturbations (the curves `eps_adv = 0.23 m`, `sigma = 0.55 m`); and CARRL costs little
+# reward without perturbation. Reward here is the sparse episode reward: +1 at the goal,
+# -0.25 on collision, 0 on a timeout.
+#
+# Opponents: the paper's evaluation cycle (`mixed`: the other agent's policy cycles with the case
+# index over `carrl.envs.MIXED_CYCLE`, listed below). CARRL uses CROWN bounds with the L∞ ball
+# on the two position inputs.
+
+# %% tags=["parameters"]
+mode = "quick"
+out_dir = "book/_generated"
+model_name = "collision-avoidance"
+opponent = "mixed"
+
+# %%
+# %matplotlib inline
+import pandas as pd
+import torch
+from IPython.display import Markdown, display
+
+from carrl.envs import MIXED_CYCLE
+from carrl.evaluate import summarize, sweep
+from carrl.plots import robustness_vs_eps, save_figure
+
+if mode not in ("smoke", "quick", "full"):
+    raise ValueError(f"unknown mode {mode!r}")
+torch.set_num_threads(1)
+# The grid of the Fig. 3 and Fig. 4 pages (04 runs the same sweep and hits its cache).
+GRID = {
+    "smoke": {"eps": [0.0, 0.1], "fgst": [0.23], "uniform": [0.55], "seeds": (0,),
+              "episodes": 4},
+    "quick": {"eps": [0.0, 0.025, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3],
+              "fgst": [0.0, 0.1, 0.17, 0.23, 0.3], "uniform": [0.1, 0.28, 0.4, 0.55],
+              "seeds": (0, 1), "episodes": 50},
+    "full": {"eps": [0.0, 0.025, 0.05, 0.075, 0.1, 0.125, 0.15, 0.2, 0.25, 0.3, 0.4],
+             "fgst": [0.0, 0.05, 0.1, 0.17, 0.23, 0.3], "uniform": [0.1, 0.28, 0.4, 0.55],
+             "seeds": (0, 1, 2, 3, 4), "episodes": 100},
+}[mode]
+common = {"seeds": GRID["seeds"], "episodes_per_seed": GRID["episodes"], "opponent": opponent,
+          "method": "crown", "progress": False}
+df = sweep(model_name, "carrl/CollisionAvoidance-v0", GRID["eps"],
+           {"fgst": GRID["fgst"], "uniform": GRID["uniform"]}, **common)
+summary = summarize(df)
+display(Markdown(
+    f"{len(df):,} episodes: {len(GRID['eps'])} values of ε x "
+    f"{len(GRID['fgst']) + len(GRID['uniform'])} perturbations x {len(GRID['seeds'])} seeds x "
+    f"{GRID['episodes']} episodes ({mode} mode; the paper's protocol is 5 x 100 per point, "
+    f"`make figures FULL=1`). Opponents: "
+    + (", ".join(MIXED_CYCLE) + " by case index." if opponent == "mixed" else f"{opponent}.")))
+
+# %% [markdown]
+# ## Fig. 3: collisions and reward vs ε
+#
+# (a, b) under the FGST attack, (c, d) under uniform noise, one line per magnitude; the shaded
+# bands are 95 % bootstrap confidence intervals of the mean over episodes.
+
+# %%
+fig = robustness_vs_eps(summary, ("fgst", "uniform"), ("collided", "reward"))
+save_figure(fig, out_dir, "03_fig3_robustness_vs_eps")
+fig
+
+# %% [markdown]
+# ## The paper's claims, checked on these numbers
+#
+# For each perturbation: collisions and reward of the nominal DQN (ε = 0), of CARRL at the
+# reward-maximising ε, and at the largest ε of the grid.
+
+# %%
+def claims(summary: pd.DataFrame) -> pd.DataFrame:
+    rows = []
+    for (kind, magnitude), g in summary.groupby(["perturbation", "magnitude"]):
+        g = g.sort_values("eps")
+        nominal, last = g.iloc[0], g.iloc[-1]
+        best = g.loc[g["reward_mean"].idxmax()]
+        rows.append({
+            "perturbation": kind, "magnitude (m)": magnitude,
+            "collisions ε=0 (%)": 100 * nominal["collided_mean"],
+            "best ε (m)": best["eps"],
+            "collisions at best ε (%)": 100 * best["collided_mean"],
+            f"collisions ε={last['eps']:g} (%)": 100 * last["collided_mean"],
+            "reward ε=0": nominal["reward_mean"],
+            "reward at best ε": best["reward_mean"],
+            f"reward ε={last['eps']:g}": last["reward_mean"],
+        })
+    return pd.DataFrame(rows).set_index(["perturbation", "magnitude (m)"])
+
+
+table = claims(summary)
+display(table.round(3))
+strong = table.loc[("fgst", max(GRID["fgst"]))]
+display(Markdown(
+    f"Under the strongest FGST attack of the grid (eps_adv = {max(GRID['fgst'])} m) the nominal "
+    f"DQN collides in **{strong['collisions ε=0 (%)']:.0f} %** of the episodes; CARRL at "
+    f"ε = {strong['best ε (m)']:g} m in **{strong['collisions at best ε (%)']:.0f} %**, with "
+    f"reward {strong['reward ε=0']:.2f} -> {strong['reward at best ε']:.2f}. "
+    + ("Quick mode uses few episodes per point: differences within the shaded bands are noise; "
+       "the full mode narrows them." if mode != "full" else "")))
+
+# %% [markdown]
+# ## Beyond the paper: the same under PGD
+#
+# The peers (SA-DQN, RADIAL-RL, WocaR-RL) evaluate against projected gradient descent, the
+# iterated FGST projected onto the `eps_adv` box: a stronger attack than FGST's single step.
+
+# %%
+pgd_magnitudes = {"smoke": [0.23], "quick": [0.17, 0.23], "full": [0.1, 0.17, 0.23, 0.3]}[mode]
+df_pgd = sweep(model_name, "carrl/CollisionAvoidance-v0", GRID["eps"], {"pgd": pgd_magnitudes},
+               pgd_steps=10, **common)
+summary_pgd = summarize(df_pgd)
+fig = robustness_vs_eps(summary_pgd, ("pgd",), ("collided", "reward"))
+save_figure(fig, out_dir, "03_pgd_robustness_vs_eps")
+fig
+
+# %%
+both = pd.concat([table, claims(summary_pgd)])
+attack_rows = both.loc[["fgst", "pgd"]]
+attack_rows = attack_rows[attack_rows.index.get_level_values(1).isin(pgd_magnitudes)]
+display(attack_rows[["collisions ε=0 (%)", "best ε (m)", "collisions at best ε (%)",
+                     "reward ε=0", "reward at best ε"]].round(3))

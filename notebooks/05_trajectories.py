@@ -1,0 +1,165 @@
+# ---
+# jupyter:
+#   jupytext:
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # Trajectories: DQN vs CARRL (Fig. 5) and conservatism growing with ε (Fig. 6)
+#
+# The paper's Fig. 5: an agent swaps places with a non-cooperative agent (which walks straight
+# to its goal and ignores everyone); both have radius 0.5 m, and the observed position of the
+# other agent is corrupted by uniform noise of ±0.4 m. The nominal DQN collides; CARRL with
+# ε = 0.1 reaches its goal. Fig. 6: the same kind of encounter without noise, CARRL with
+# ε in {0, 0.1, 0.2, 0.3, 0.4, 1.0}: the larger ε, the wider the berth, until the agent never
+# gets to its goal.
+#
+# Every episode shown is also written as a [rerun](https://rerun.io) recording (see the end of
+# the page): true and observed positions, the ε-box, per-step Q-values, certified lower bounds
+# and the chosen action.
+
+# %% tags=["parameters"]
+mode = "quick"
+out_dir = "book/_generated"
+model_name = "collision-avoidance"
+sigma = 0.4  # m, uniform noise on the other agent's observed position (Fig. 5)
+eps_fig5 = 0.1  # m
+eps_fig6 = [0.0, 0.1, 0.2, 0.3, 0.4, 1.0]  # m
+seed = 0
+
+# %%
+# %matplotlib inline
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+from IPython.display import Markdown, display
+
+from carrl.attacks import UniformNoise
+from carrl.defense import CARRLPolicy, eps_vector
+from carrl.envs import OBS_NAMES, OTHER_POSITION
+from carrl.evaluate import rollout
+from carrl.plots import rollout_episodes, save_figure, trajectories
+from carrl.recording import record_rollout
+from carrl.train import load_model
+
+if mode not in ("smoke", "quick", "full"):
+    raise ValueError(f"unknown mode {mode!r}")
+torch.set_num_threads(1)
+model = load_model(model_name)
+recordings = Path(out_dir) / "recordings"
+copies = {"smoke": 8, "quick": 200, "full": 500}[mode]
+
+# %% [markdown]
+# ## The scenario
+#
+# A swap: the RL agent starts at (-3, 0) with its goal at (3, 0); the other agent starts at
+# (3, 0.2) with its goal at (-3, 0.2), so the two meet nearly head-on (rows: start x, y, goal x,
+# y, preferred speed in m/s, radius in m). The noise is random, so we run `copies` copies of the
+# scenario, each with its own noise draws from one seeded stream (seed `seed`), with the
+# nominal DQN and with CARRL (ε = 0.1) on the *same* noise, and show the first copy where the
+# DQN collides and CARRL reaches the goal, as the paper's figure does.
+
+# %%
+scenario = np.array([[-3.0, 0.0, 3.0, 0.0, 1.0, 0.5],
+                     [3.0, 0.2, -3.0, 0.2, 1.0, 0.5]])
+display(pd.DataFrame(scenario, index=["RL agent", "other agent"],
+                     columns=["start x", "start y", "goal x", "goal y", "speed", "radius"]))
+cases = np.repeat(scenario[None], copies, axis=0)
+eps5 = eps_vector(eps_fig5, len(OBS_NAMES), OTHER_POSITION)
+carrl5 = CARRLPolicy(model, eps5)
+noise = UniformNoise(sigma, OTHER_POSITION, seed=seed)
+dqn_runs = rollout(model, cases, "noncoop", noise, seed=seed)
+carrl_runs = rollout(carrl5, cases, "noncoop", noise, seed=seed)
+outcomes = pd.DataFrame({
+    "collision rate": [dqn_runs.collided.mean(), carrl_runs.collided.mean()],
+    "goal rate": [dqn_runs.reached_goal.mean(), carrl_runs.reached_goal.mean()],
+    "mean steps": [dqn_runs.steps.mean(), carrl_runs.steps.mean()],
+}, index=["DQN", f"CARRL eps={eps_fig5}"])
+display(outcomes.round(3))
+wanted = np.flatnonzero(dqn_runs.collided & carrl_runs.reached_goal)
+shown = int(wanted[0]) if len(wanted) else int(np.argmax(dqn_runs.collided))
+display(Markdown(
+    f"Over the {copies} noise draws, the DQN collides in **{dqn_runs.collided.mean():.0%}** and "
+    f"CARRL in **{carrl_runs.collided.mean():.0%}**; {len(wanted)} copies show the paper's "
+    f"picture (DQN collides, CARRL reaches the goal). Shown: copy **{shown}** of seed {seed}."
+    + ("" if len(wanted) else " No copy shows it in this mode; the first DQN collision is shown.")))
+
+# %% [markdown]
+# ## Fig. 5: DQN vs CARRL under noise
+#
+# Discs every 5 steps (fading from start to end), stars the goals, crosses where the RL agent
+# *saw* the other agent at each step.
+
+# %%
+episodes5 = rollout_episodes(dqn_runs, [shown]) + rollout_episodes(carrl_runs, [shown])
+fig = trajectories(episodes5, titles=["(a) DQN", f"(b) CARRL, eps = {eps_fig5} m"], ncols=2,
+                   panel_size=4.5)
+fig.suptitle(f"noise ±{sigma} m on the observed position, non-cooperative other agent")
+save_figure(fig, out_dir, "05_fig5_dqn_vs_carrl")
+fig
+
+# %% [markdown]
+# ## Fig. 6: more ε, more caution (no noise)
+#
+# The same scenario, observed exactly, CARRL with growing ε. The ε-box now only stands for
+# uncertainty the agent assumes, not for any actual error.
+
+# %%
+eps6 = np.stack([eps_vector(e, len(OBS_NAMES), OTHER_POSITION) for e in eps_fig6])
+carrl6 = CARRLPolicy(model, eps6)  # one radius per row: all six episodes in one batch
+runs6 = rollout(carrl6, np.repeat(scenario[None], len(eps_fig6), axis=0), "noncoop", seed=seed)
+episodes6 = [replace(e, observed=None) for e in rollout_episodes(runs6)]
+fig = trajectories(episodes6, titles=[f"eps = {e:g} m" for e in eps_fig6], ncols=3,
+                   panel_size=3.6)
+save_figure(fig, out_dir, "05_fig6_conservatism")
+fig
+
+# %%
+rel = runs6.positions[:, :, 1] - runs6.positions[:, :, 0]
+gap = np.linalg.norm(rel, axis=-1) - scenario[:, 5].sum()
+alive = np.vstack([np.ones((1, len(eps_fig6)), bool), runs6.active])
+fig6_table = pd.DataFrame({
+    "eps (m)": eps_fig6,
+    "closest surface gap (m)": np.where(alive, gap, np.inf).min(axis=0),
+    "outcome": [e.outcome for e in episodes6],
+    "steps": runs6.steps,
+}).set_index("eps (m)")
+display(fig6_table.round(3))
+
+# %% [markdown]
+# ## Recordings
+#
+# Each episode above as a rerun recording, in `book/_generated/recordings/` (the links below
+# download them). Open one with `.venv/bin/rerun FILE.rrd` (the viewer comes with the
+# `rerun-sdk` package in `.venv`) and scrub the `step` timeline: the scene shows both agents'
+# true discs, the observed disc and the ε-box; the plots beside it each action's nominal
+# Q-value (`q/`), its certified lower bound (`q_lower/`) and the chosen action.
+
+# %%
+written = [
+    record_rollout(recordings / "fig5_dqn.rrd", dqn_runs, shown, 0.0, bounds=False),
+    record_rollout(recordings / "fig5_carrl.rrd", carrl_runs, shown, eps5),
+]
+for k, e in enumerate(eps_fig6):
+    written.append(record_rollout(recordings / f"fig6_eps_{e:g}.rrd", runs6, k, eps6[k]))
+display(pd.DataFrame({"file": [p.name for p in written],
+                      "size (kB)": [round(p.stat().st_size / 1e3, 1) for p in written]}))
+
+# %% [markdown]
+# Downloads: {download}`fig5_dqn.rrd <recordings/fig5_dqn.rrd>`,
+# {download}`fig5_carrl.rrd <recordings/fig5_carrl.rrd>`,
+# {download}`fig6_eps_0.rrd <recordings/fig6_eps_0.rrd>`,
+# {download}`fig6_eps_0.1.rrd <recordings/fig6_eps_0.1.rrd>`,
+# {download}`fig6_eps_0.2.rrd <recordings/fig6_eps_0.2.rrd>`,
+# {download}`fig6_eps_0.3.rrd <recordings/fig6_eps_0.3.rrd>`,
+# {download}`fig6_eps_0.4.rrd <recordings/fig6_eps_0.4.rrd>`,
+# {download}`fig6_eps_1.rrd <recordings/fig6_eps_1.rrd>`.

@@ -1,0 +1,395 @@
+"""carrl.bounds: soundness (sampling + PGD), exactness, the interface and input validation.
+
+The helpers at the top (random nets, ball samplers, a small projected-gradient minimiser) are also
+used by tests/test_bounds_milp.py.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from torch import nn
+
+from carrl.bounds import METHODS, QBounds, _linear_bounds, exact_q_lower, prepare, q_bounds
+
+INF = math.inf
+P_VALUES = (1, 2, INF)
+
+
+# --------------------------------------------------------------------------------- helpers
+def random_net(seed: int, sizes: list[int], dtype=torch.float64, bias_scale=0.5) -> nn.Sequential:
+    """A Linear/ReLU MLP with Gaussian weights (He scale) and biases, reproducible by seed."""
+    gen = torch.Generator().manual_seed(seed)
+    layers: list[nn.Module] = []
+    for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+        lin = nn.Linear(n_in, n_out, dtype=dtype)
+        with torch.no_grad():
+            weight = torch.randn(n_out, n_in, generator=gen, dtype=dtype)
+            lin.weight.copy_(weight * (2 / n_in) ** 0.5)
+            lin.bias.copy_(torch.randn(n_out, generator=gen, dtype=dtype) * bias_scale)
+        layers.append(lin)
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+def _unit_ball_samples(d: int, p: float, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Points of the unit L_p ball in R^d: interior, surface and (L_inf, L_1) vertices."""
+    if d == 0:
+        return np.zeros((1, 0))
+    if p == INF:
+        inner = rng.uniform(-1, 1, size=(n, d))
+        face = inner.copy()
+        face[np.arange(n), rng.integers(0, d, n)] = rng.choice([-1.0, 1.0], n)
+        corners = np.array(np.meshgrid(*[[-1.0, 1.0]] * d)).reshape(d, -1).T if d <= 10 else []
+        return np.concatenate([inner, face, np.reshape(corners, (-1, d))])
+    if p == 2:
+        g = rng.normal(size=(2 * n, d))
+        g /= np.linalg.norm(g, axis=1, keepdims=True)
+        g[:n] *= rng.uniform(size=(n, 1)) ** (1 / d)
+        return g
+    e = rng.exponential(size=(2 * n, d)) * rng.choice([-1.0, 1.0], size=(2 * n, d))
+    e /= np.abs(e).sum(1, keepdims=True)
+    e[:n] *= rng.uniform(size=(n, 1)) ** (1 / d)
+    vertices = np.concatenate([np.eye(d), -np.eye(d)])
+    return np.concatenate([e, vertices])
+
+
+def sample_ball(obs: np.ndarray, eps: np.ndarray, p: float, n: int, seed: int) -> np.ndarray:
+    """``(N, n_in)`` points of ``{s : ||(s - obs) / eps||_p <= 1}`` (dims with eps = 0 fixed)."""
+    rng = np.random.default_rng(seed)
+    moving = np.flatnonzero(eps > 0)
+    y = _unit_ball_samples(len(moving), p, n, rng)
+    points = np.repeat(obs[None, :], len(y), axis=0)
+    points[:, moving] += y * eps[moving]
+    return points
+
+
+def _project(y: torch.Tensor, p: float) -> torch.Tensor:
+    """Euclidean projection of each row onto the unit L_p ball (Duchi et al. 2008 for L_1)."""
+    if p == INF:
+        return y.clamp(-1, 1)
+    if p == 2:
+        return y / y.norm(dim=-1, keepdim=True).clamp(min=1)
+    a = y.abs()
+    inside = a.sum(-1, keepdim=True) <= 1
+    u = a.sort(dim=-1, descending=True).values
+    css = u.cumsum(-1)
+    k = torch.arange(1, y.shape[-1] + 1, dtype=y.dtype)
+    rho = ((u - (css - 1) / k) > 0).sum(-1, keepdim=True).clamp(min=1)
+    theta = (css.gather(-1, rho - 1) - 1) / rho.to(y.dtype)
+    projected = y.sign() * (a - theta).clamp(min=0)
+    return torch.where(inside, y, projected)
+
+
+def pgd_extremes(
+    net: nn.Module, obs: np.ndarray, eps: np.ndarray, p: float, seed: int,
+    steps: int = 60, restarts: int = 4,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Smallest and largest value of every Q found by projected gradient inside the ball."""
+    dtype = next(net.parameters()).dtype
+    moving = np.flatnonzero(eps > 0)
+    x0 = torch.as_tensor(obs, dtype=dtype)
+    n_out = net(x0[None]).shape[1]
+    if len(moving) == 0:
+        q = net(x0[None])[0].detach().numpy()
+        return q, q
+    scale = torch.as_tensor(eps[moving], dtype=dtype)
+    gen = torch.Generator().manual_seed(seed)
+    # copies: restarts x (minimise action a, maximise action a)
+    start = torch.rand(restarts, 2 * n_out, len(moving), generator=gen, dtype=dtype) * 2 - 1
+    y = _project(start, p).requires_grad_(True)
+    sign = torch.cat([torch.ones(n_out), -torch.ones(n_out)]).to(dtype)
+    pick = torch.cat([torch.arange(n_out), torch.arange(n_out)])
+    best = torch.full((2 * n_out,), math.inf, dtype=dtype)
+    for step in range(steps + 1):
+        s = x0.expand(restarts, 2 * n_out, -1).clone()
+        s[..., moving] = s[..., moving] + y * scale
+        q = net(s)
+        objective = sign * q[..., pick].diagonal(dim1=-2, dim2=-1)  # copy c looks at action pick[c]
+        best = torch.minimum(best, objective.detach().min(0).values)
+        if step == steps:
+            break
+        (grad,) = torch.autograd.grad(objective.sum(), y)
+        lr = 0.5 * (1 - step / steps) + 0.02
+        with torch.no_grad():
+            if p == INF:
+                direction = grad.sign()
+            else:
+                direction = grad / grad.norm(dim=-1, keepdim=True).clamp(min=1e-30)
+            y = _project(y - lr * direction, p).requires_grad_(True)
+    best = best.numpy()
+    return best[:n_out], -best[n_out:]
+
+
+def assert_sound(bounds: QBounds, net: nn.Module, obs: np.ndarray, eps: np.ndarray, p, seed):
+    """lower <= Q(s) <= upper for sampled points and PGD extremes of every ball of the batch."""
+    lower, upper = bounds.lower.double().numpy(), bounds.upper.double().numpy()
+    dtype = next(net.parameters()).dtype
+    for i in range(obs.shape[0]):
+        e = eps[i] if eps.ndim == 2 else np.broadcast_to(eps, obs[i].shape)
+        points = sample_ball(obs[i], e, p, 1500, seed + i)
+        with torch.no_grad():
+            values = net(torch.as_tensor(points, dtype=dtype)).double().numpy()
+        lo, hi = pgd_extremes(net, obs[i], e, p, seed + i)
+        lo = np.minimum(lo, values.min(0))
+        hi = np.maximum(hi, values.max(0))
+        tol = 1e-9 * (1 + np.abs(values).max()) if dtype == torch.float64 else 1e-4
+        assert np.all(lower[i] <= lo + tol), (lower[i] - lo).max()
+        assert np.all(hi <= upper[i] + tol), (hi - upper[i]).max()
+
+
+# --------------------------------------------------------------------------------- soundness
+@st.composite
+def bound_problems(draw):
+    seed = draw(st.integers(0, 2**31 - 1))
+    n_in = draw(st.integers(1, 5))
+    hidden = draw(st.lists(st.integers(1, 8), min_size=1, max_size=3))
+    n_out = draw(st.integers(1, 4))
+    batch = draw(st.integers(1, 3))
+    eps_kind = draw(st.sampled_from(["scalar", "vector", "batched"]))
+    radius = draw(st.sampled_from([0.01, 0.3, 1.0, 3.0]))
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(batch, n_in))
+    eps_shape = {"scalar": (), "vector": (n_in,), "batched": (batch, n_in)}[eps_kind]
+    eps = rng.uniform(0.2, 1.0, size=eps_shape) * radius
+    if eps_kind != "scalar":
+        eps = eps * (rng.uniform(size=eps_shape) > 0.3)  # some exact inputs
+    return random_net(seed, [n_in, *hidden, n_out]), obs, eps, seed
+
+
+@settings(max_examples=60, deadline=None)
+@given(problem=bound_problems(), p=st.sampled_from(P_VALUES), method=st.sampled_from(METHODS))
+def test_bounds_contain_sampled_and_attacked_values(problem, p, method):
+    net, obs, eps, seed = problem
+    bounds = q_bounds(net, obs, eps, p=p, method=method)
+    assert bounds.lower.shape == bounds.upper.shape == (obs.shape[0], net[-1].out_features)
+    eps_full = np.broadcast_to(eps, obs.shape) if np.ndim(eps) < 2 else eps
+    assert_sound(bounds, net, obs, np.asarray(eps_full), p, seed)
+
+
+@pytest.mark.parametrize("p", P_VALUES)
+@pytest.mark.parametrize("method", METHODS)
+def test_soundness_on_the_paper_sized_network_in_float32(p, method):
+    """11-64-64-11 in float32 (as SB3 trains it), eps on the two position inputs only."""
+    net = random_net(7, [11, 64, 64, 11], dtype=torch.float32)
+    rng = np.random.default_rng(7)
+    obs = rng.normal(size=(4, 11))
+    eps = np.zeros(11)
+    eps[[4, 5]] = 0.2
+    bounds = q_bounds(net, obs, eps, p=p, method=method)
+    assert bounds.lower.dtype == torch.float32
+    assert_sound(bounds, net, obs, np.broadcast_to(eps, obs.shape), p, seed=3)
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("p", P_VALUES)
+def test_large_batches_agree_with_small_ones(method, p):
+    """Batches above the numpy size limit run in torch (and drop exact inputs): same numbers."""
+    net = random_net(3, [6, 16, 16, 5])
+    rng = np.random.default_rng(3)
+    obs = rng.normal(size=(96, 6))
+    eps = rng.uniform(0, 0.5, size=(96, 6)) * (rng.uniform(size=(96, 6)) > 0.4)
+    eps[:, 2] = 0.0  # an input exact for the whole batch
+    big = q_bounds(net, obs, eps, p=p, method=method)
+    small = [
+        q_bounds(net, obs[i : i + 8], eps[i : i + 8], p=p, method=method) for i in range(0, 96, 8)
+    ]
+    for name in ("lower", "upper"):
+        joined = torch.cat([getattr(b, name) for b in small])
+        torch.testing.assert_close(getattr(big, name), joined, rtol=1e-12, atol=1e-12)
+    assert_sound(big, net, obs[:4], eps[:4], p, seed=5)
+
+
+# --------------------------------------------------------------------------------- exactness
+@pytest.mark.parametrize("dtype, tol", [(torch.float64, 1e-12), (torch.float32, 1e-5)])
+@pytest.mark.parametrize("p", P_VALUES)
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("batch", [1, 40])
+def test_zero_eps_gives_the_q_values(dtype, tol, p, method, batch):
+    net = random_net(11, [5, 12, 12, 12, 4], dtype=dtype)
+    obs = torch.randn(batch, 5, generator=torch.Generator().manual_seed(1), dtype=dtype)
+    bounds = q_bounds(net, obs, 0.0, p=p, method=method)
+    with torch.no_grad():
+        q = net(obs)
+    torch.testing.assert_close(bounds.lower, q, rtol=tol, atol=tol)
+    torch.testing.assert_close(bounds.upper, q, rtol=tol, atol=tol)
+
+
+def _stable_case(seed: int):
+    """A net and ball where no ReLU changes sign (checked), and its exact affine form there."""
+    net = random_net(seed, [4, 10, 10, 3], bias_scale=3.0)
+    obs = np.random.default_rng(seed).normal(size=4) * 0.3
+    eps = np.array([0.02, 0.0, 0.03, 0.01])
+    x = torch.as_tensor(obs)
+    layers = [m for m in net if isinstance(m, nn.Linear)]
+    a = torch.eye(4, dtype=torch.float64)
+    for lin in layers[:-1]:
+        x = lin(x)
+        active = (x > 0).to(torch.float64)
+        a = active[:, None] * (lin.weight @ a)
+        x = torch.relu(x)
+    a = (layers[-1].weight @ a).detach()
+    center = net(torch.as_tensor(obs)).detach()
+    return net, obs, eps, a.numpy(), center.numpy()
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("p", P_VALUES)
+@pytest.mark.parametrize("method", ["fast-lin", "crown"])
+def test_linear_region_bounds_are_exact(seed, p, method):
+    net, obs, eps, a, center = _stable_case(seed)
+    # precondition: the method's own intermediate bounds show every hidden ReLU stable
+    params = prepare(net).numpy_params
+    q_dual = {1: INF, 2: 2, INF: 1}[p]
+    hidden = _linear_bounds(params, obs[None], eps[None], q_dual, method == "crown")[:-1]
+    assert all(np.all((lo > 0) | (hi < 0)) for lo, hi in hidden)
+    radius = np.linalg.norm(a * eps, ord=q_dual, axis=1)
+    bounds = q_bounds(net, obs, eps, p=p, method=method)
+    np.testing.assert_allclose(bounds.lower[0].numpy(), center - radius, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(bounds.upper[0].numpy(), center + radius, rtol=1e-12, atol=1e-12)
+
+
+def test_crown_is_not_always_tighter_than_ibp():
+    """Why the IBP/CROWN ordering is checked statistically (test_bounds_milp), not asserted.
+
+    One neuron z = s + 0.05 on s in [-1, 1]: u = 1.05 > -l = 0.95, so CROWN picks the lower line
+    relu(z) >= z, whose minimum -0.95 is below IBP's relu(l) = 0 (the true minimum).
+    """
+    net = nn.Sequential(nn.Linear(1, 1), nn.ReLU(), nn.Linear(1, 1)).double()
+    with torch.no_grad():
+        net[0].weight.fill_(1.0)
+        net[0].bias.fill_(0.05)
+        net[2].weight.fill_(1.0)
+        net[2].bias.fill_(0.0)
+    crown = q_bounds(net, [0.0], 1.0, method="crown").lower.item()
+    ibp = q_bounds(net, [0.0], 1.0, method="ibp").lower.item()
+    assert crown == pytest.approx(-0.95) and ibp == pytest.approx(0.0)
+
+
+@pytest.mark.parametrize("method", ["fast-lin", "crown"])
+def test_all_actions_at_once_equal_one_action_per_call(method):
+    """The paper bounded each action by its own pass; batching them changes nothing."""
+    net = random_net(5, [11, 64, 64, 11], dtype=torch.float32)
+    obs = np.random.default_rng(5).normal(size=(3, 11))
+    eps = np.full(11, 0.05)
+    together = q_bounds(net, obs, eps, method=method)
+    for action in range(11):
+        single = nn.Sequential(*list(net)[:-1], nn.Linear(64, 1))
+        with torch.no_grad():
+            single[-1].weight.copy_(net[-1].weight[action : action + 1])
+            single[-1].bias.copy_(net[-1].bias[action : action + 1])
+        alone = q_bounds(single, obs, eps, method=method)
+        torch.testing.assert_close(alone.lower[:, 0], together.lower[:, action])
+        torch.testing.assert_close(alone.upper[:, 0], together.upper[:, action])
+
+
+# --------------------------------------------------------------------------------- interface
+def test_accepts_every_network_form_and_array_kind():
+    import gymnasium as gym
+    from stable_baselines3 import DQN
+
+    model = DQN("MlpPolicy", gym.make("CartPole-v1"), policy_kwargs={"net_arch": [8, 8]}, seed=0)
+    obs = np.array([[0.1, -0.2, 0.03, 0.4], [0.0, 0.1, -0.05, -0.3]], dtype=np.float32)
+    eps = np.array([0.05, 0.1, 0.01, 0.1], dtype=np.float32)
+    reference = q_bounds(model, obs, eps)
+    for net in (model.q_net, model.q_net.q_net, prepare(model)):
+        for o in (obs, torch.as_tensor(obs), obs.astype(np.float64)):
+            got = q_bounds(net, o, torch.as_tensor(eps))
+            torch.testing.assert_close(got.lower, reference.lower)
+            torch.testing.assert_close(got.upper, reference.upper)
+    assert reference.lower.dtype == torch.float32
+    assert q_bounds(model, obs[0], eps).lower.shape == (1, 2)  # 1-D obs -> B = 1
+    with torch.no_grad():
+        q = model.q_net(torch.as_tensor(obs))
+    assert torch.all(reference.lower <= q) and torch.all(q <= reference.upper)
+
+
+def test_eps_forms_agree():
+    net = random_net(2, [3, 6, 2])
+    obs = np.random.default_rng(2).normal(size=(2, 3))
+    scalar = q_bounds(net, obs, 0.1)
+    for eps in (np.float64(0.1), np.full(3, 0.1), np.full((2, 3), 0.1), torch.full((3,), 0.1)):
+        got = q_bounds(net, obs, eps)
+        torch.testing.assert_close(got.lower, scalar.lower)
+        torch.testing.assert_close(got.upper, scalar.upper)
+    rows = q_bounds(net, obs, np.array([[0.1, 0.1, 0.1], [0.0, 0.0, 0.0]]))
+    torch.testing.assert_close(rows.lower[0], scalar.lower[0])
+    torch.testing.assert_close(rows.lower[1], rows.upper[1])  # second ball is a point
+
+
+def test_prepare_snapshots_the_weights_and_bounds_are_frozen():
+    net = random_net(4, [3, 5, 2])
+    prepared = prepare(net)
+    assert prepare(prepared) is prepared
+    before = q_bounds(prepared, np.zeros(3), 0.1)
+    with torch.no_grad():
+        net[0].weight.mul_(3.0)
+    after = q_bounds(prepared, np.zeros(3), 0.1)
+    torch.testing.assert_close(before.lower, after.lower)
+    assert not torch.allclose(q_bounds(net, np.zeros(3), 0.1).lower, before.lower)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        before.lower = before.upper  # type: ignore[misc]
+    assert prepare(net, dtype=torch.float32).dtype == torch.float32
+
+
+def test_unsupported_network_raises_type_error_naming_the_layer():
+    net = nn.Sequential(nn.Linear(3, 4), nn.Tanh(), nn.Linear(4, 2))
+    with pytest.raises(TypeError, match="Tanh"):
+        q_bounds(net, np.zeros(3), 0.1)
+    with pytest.raises(TypeError, match="float32 or torch.float64"):
+        prepare(random_net(0, [3, 2]), dtype=torch.float16)
+
+
+# --------------------------------------------------------------------------------- validation
+_NET = random_net(0, [3, 4, 2])
+
+
+@pytest.mark.parametrize(
+    "obs, eps, p, method, message",
+    [
+        ([0.0, np.nan, 0.0], 0.1, INF, "crown", "obs contains NaN or inf"),
+        ([0.0, np.inf, 0.0], 0.1, INF, "ibp", "obs contains NaN or inf"),
+        (np.full((40, 3), np.nan), 0.1, INF, "crown", "obs contains NaN or inf"),
+        ([0.0, 0.0, 0.0], np.nan, INF, "crown", "eps must be finite"),
+        ([0.0, 0.0, 0.0], [0.1, np.inf, 0.1], 2, "crown", "eps contains NaN or inf"),
+        ([0.0, 0.0, 0.0], [0.1, np.nan, 0.1], 1, "fast-lin", "eps contains NaN or inf"),
+        ([0.0, 0.0, 0.0], -0.1, INF, "crown", "eps must be >= 0"),
+        ([0.0, 0.0, 0.0], [0.1, -1e-9, 0.1], INF, "crown", "eps must be >= 0"),
+        (np.zeros((40, 3)), -np.ones((40, 3)), INF, "crown", "eps must be >= 0"),
+        ([0.0, 0.0], 0.1, INF, "crown", "obs must have shape"),
+        (np.zeros((2, 2, 3)), 0.1, INF, "crown", "obs must have shape"),
+        ([0.0, 0.0, 0.0], [0.1, 0.1], INF, "crown", "eps must be a scalar or have shape"),
+        (np.zeros((2, 3)), np.zeros((3, 3)), INF, "crown", "eps must be a scalar or have shape"),
+        (np.zeros((2, 3)), np.zeros((1, 3)), INF, "crown", "eps must be a scalar or have shape"),
+        ([0.0, 0.0, 0.0], 0.1, 3, "crown", "p must be 1, 2 or inf"),
+        ([0.0, 0.0, 0.0], 0.1, 0.5, "crown", "p must be 1, 2 or inf"),
+        ([0.0, 0.0, 0.0], 0.1, "inf", "crown", "p must be 1, 2 or inf"),
+        ([0.0, 0.0, 0.0], 0.1, True, "crown", "p must be 1, 2 or inf"),
+        ([0.0, 0.0, 0.0], 0.1, INF, "CROWN", "unknown method 'CROWN'"),
+        ([0.0, 0.0, 0.0], 0.1, INF, "lp", "unknown method 'lp'"),
+    ],
+)
+def test_bad_input_raises_value_error_saying_which(obs, eps, p, method, message):
+    with pytest.raises(ValueError, match=message):
+        q_bounds(_NET, obs, eps, p=p, method=method)
+
+
+@pytest.mark.parametrize(
+    "obs, eps, p, message",
+    [
+        ([0.0, 0.0, 0.0], 0.1, 2, "p in {1, inf}"),
+        ([0.0, np.nan, 0.0], 0.1, INF, "obs contains NaN or inf"),
+        ([0.0, 0.0, 0.0], -0.1, 1, "eps must be >= 0"),
+        ([0.0, 0.0, 0.0], 0.1, 7, "p must be 1, 2 or inf"),
+    ],
+)
+def test_exact_q_lower_validates_too(obs, eps, p, message):
+    with pytest.raises(ValueError, match=message):
+        exact_q_lower(_NET, obs, eps, p=p)

@@ -1,0 +1,156 @@
+"""Tests of carrl.defense.CARRLPolicy against the real carrl.bounds.q_bounds."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import DQN
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
+from torch import nn
+
+from carrl.bounds import q_bounds
+from carrl.defense import CARRLPolicy, certified_actions, eps_vector
+
+torch.set_num_threads(1)
+
+
+def random_net(seed: int, n: int = 6, hidden: int = 16, actions: int = 5) -> nn.Sequential:
+    torch.manual_seed(seed)
+    return nn.Sequential(
+        nn.Linear(n, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+        nn.Linear(hidden, actions),
+    )
+
+
+def go_or_wait_net() -> nn.Sequential:
+    """Q_go = x - 1 (good when the observed clearance x is large), Q_wait = 0.5, for x > 0."""
+    net = nn.Sequential(nn.Linear(1, 2), nn.ReLU(), nn.Linear(2, 2))
+    with torch.no_grad():
+        net[0].weight.copy_(torch.tensor([[1.0], [-1.0]]))
+        net[0].bias.zero_()
+        net[2].weight.copy_(torch.tensor([[1.0, -1.0], [0.0, 0.0]]))
+        net[2].bias.copy_(torch.tensor([-1.0, 0.5]))
+    return net
+
+
+def tiny_dqn(seed: int = 0) -> DQN:
+    return DQN("MlpPolicy", "CartPole-v1", policy_kwargs={"net_arch": [4, 4]}, seed=seed,
+               device="cpu")
+
+
+def test_eps_zero_is_the_nominal_dqn() -> None:
+    model = tiny_dqn()
+    obs = np.random.default_rng(0).normal(scale=0.5, size=(512, 4)).astype(np.float32)
+    nominal, _ = model.predict(obs, deterministic=True)
+    policy = CARRLPolicy(model, eps=0.0)
+    actions, state = policy.predict(obs)
+    assert state is None
+    np.testing.assert_array_equal(actions, nominal)
+    assert policy.certified.all()  # with eps = 0 the argmax is certified
+    single, _ = policy.predict(obs[3])
+    assert single.shape == () and single == nominal[3]
+    assert policy.certified.shape == ()
+
+
+def test_growing_eps_switches_to_the_safe_action() -> None:
+    net = go_or_wait_net()
+    obs = np.array([[2.0]], dtype=np.float32)  # nominal: go (1.0 > 0.5)
+    chosen = {}
+    for eps in (0.0, 0.25, 0.45, 0.55, 0.75, 1.0, 3.0):
+        policy = CARRLPolicy(net, eps=eps)
+        chosen[eps] = int(policy.predict(obs)[0][0])
+        lower_go = policy.last_bounds.lower[0, 0].item()
+        if eps < 2:  # stable ReLUs: the bound is exact
+            assert lower_go == pytest.approx(1.0 - eps, abs=1e-6)
+    assert chosen == {0.0: 0, 0.25: 0, 0.45: 0, 0.55: 1, 0.75: 1, 1.0: 1, 3.0: 1}
+
+
+def test_certified_flag_on_a_constructed_case() -> None:
+    net = go_or_wait_net()
+    obs = np.array([[2.0]], dtype=np.float32)
+    policy = CARRLPolicy(net, eps=0.3)
+    policy.predict(obs)
+    assert policy.certified.tolist() == [True]  # lower(go) = 0.7 >= upper(wait) = 0.5
+    policy = CARRLPolicy(net, eps=0.7)
+    policy.predict(obs)
+    assert policy.certified.tolist() == [False]  # wait chosen, but upper(go) = 2.7 > 0.5
+    actions = torch.tensor([0, 1, 1])
+    lower = torch.tensor([[1.0, 0.0], [0.0, 1.0], [0.5, 0.4]])
+    upper = torch.tensor([[1.5, 1.0], [1.1, 1.2], [0.6, 0.7]])
+    assert certified_actions(actions, lower, upper).tolist() == [True, False, False]
+
+
+def test_certified_actions_are_unbeatable_inside_the_ball() -> None:
+    """For a certified row no sampled state in the ball makes the DQN prefer another action."""
+    net = random_net(1)
+    rng = np.random.default_rng(1)
+    obs = rng.normal(size=(64, 6)).astype(np.float32)
+    eps = eps_vector(0.05, 6, mask=[0, 2, 4])
+    policy = CARRLPolicy(net, eps=eps, method="crown")
+    actions, _ = policy.predict(obs)
+    cert = policy.certified
+    assert 0 < cert.sum() < len(cert)  # the test is informative both ways
+    samples = obs[:, None, :] + rng.uniform(-1, 1, size=(64, 200, 6)).astype(np.float32) * eps
+    with torch.no_grad():
+        q = net(torch.as_tensor(samples.reshape(-1, 6))).reshape(64, 200, -1)
+    sampled_best = q.argmax(dim=2).numpy()
+    assert (sampled_best[cert] == actions[cert, None]).all()
+    # And the robust choice maximises the certified lower bound of the real q_bounds.
+    ref = q_bounds(net, obs, eps, method="crown").lower.argmax(dim=1).numpy()
+    np.testing.assert_array_equal(actions, ref)
+
+
+def test_per_row_eps_mixes_nominal_and_robust_rows() -> None:
+    net = random_net(2)
+    obs = np.random.default_rng(2).normal(size=(40, 6)).astype(np.float32)
+    eps_rows = np.zeros((40, 6), dtype=np.float32)
+    eps_rows[20:, [1, 3]] = 0.5
+    policy = CARRLPolicy(net)
+    d = policy.decide(obs, eps_rows)
+    with torch.no_grad():
+        nominal = net(torch.as_tensor(obs)).argmax(dim=1).numpy()
+    np.testing.assert_array_equal(d.actions[:20], nominal[:20])
+    robust = q_bounds(net, obs[20:], eps_rows[20:]).lower.argmax(dim=1).numpy()
+    np.testing.assert_array_equal(d.actions[20:], robust)
+    assert (d.actions[20:] != nominal[20:]).any()  # eps = 0.5 changes some decisions
+
+
+@pytest.mark.parametrize("method", ["ibp", "fast-lin", "crown"])
+def test_methods_and_sb3_evaluate_policy(method: str) -> None:
+    model = tiny_dqn(1)
+    policy = CARRLPolicy(model, eps=0.05, method=method)
+    env = Monitor(gymnasium.make("CartPole-v1", max_episode_steps=50))
+    mean, std = evaluate_policy(policy, env, n_eval_episodes=2, deterministic=True)
+    assert 1 <= mean <= 50
+
+
+def test_eps_vector() -> None:
+    np.testing.assert_array_equal(eps_vector(0.1, 4, mask=[1, 2]), np.float32([0, 0.1, 0.1, 0]))
+    np.testing.assert_array_equal(eps_vector(0.2, 3), np.float32([0.2, 0.2, 0.2]))
+    with pytest.raises(ValueError):
+        eps_vector(-0.1, 3)
+    with pytest.raises(ValueError):
+        eps_vector(0.1, 3, mask=[5])
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"eps": -0.1}, {"eps": [0.1, 0.1]}, {"eps": float("nan")}, {"method": "alpha-crown"},
+     {"p": 3}],
+)
+def test_bad_arguments_raise_value_error(kwargs) -> None:
+    with pytest.raises(ValueError):
+        CARRLPolicy(random_net(0), **kwargs)
+
+
+def test_bad_observations_raise() -> None:
+    policy = CARRLPolicy(random_net(0), eps=0.1)
+    with pytest.raises(ValueError):
+        policy.predict(np.zeros((3, 5), dtype=np.float32))
+    with pytest.raises(ValueError):
+        policy.predict(np.full((2, 6), np.nan, dtype=np.float32))
+    with pytest.raises(TypeError):
+        CARRLPolicy(nn.Sequential(nn.Linear(3, 3), nn.Tanh(), nn.Linear(3, 2)))
