@@ -288,7 +288,7 @@ def _make_batch(env_id: str, seeds: Sequence[int], episodes: int, opponent: str,
         return _CartPoleBatch(np.tile(init, (repeats, 1))), ["none"] * (len(init) * repeats)
     from carrl.envs import MIXED_CYCLE, BatchedCollisionAvoidance, test_cases
 
-    cases = np.concatenate([test_cases(episodes, s) for s in seeds])
+    cases = np.concatenate([test_cases(episodes, s, opponent) for s in seeds])
     if opponent == "mixed":
         per_seed = [MIXED_CYCLE[i % len(MIXED_CYCLE)] for i in range(episodes)]
     else:

@@ -112,11 +112,14 @@ def trajectories(
     ncols: int | None = None,
     circle_every: int = 5,
     panel_size: float = 3.5,
+    limits: tuple[float, float, float, float] | None = None,
 ) -> Figure:
     """One panel per finished episode (paper Fig. 5/6 style); returns the ``Figure``.
 
     ``titles`` (one per episode) default to the outcome; the outcome is always appended.
-    All panels share their axis limits so paths compare at a glance.
+    All panels share their axis limits so paths compare at a glance: ``limits``
+    ``(xmin, xmax, ymin, ymax)`` if given (a path that runs away is then cut at the frame),
+    else the extent of all paths and goals.
     """
     import seaborn as sns
 
@@ -132,6 +135,8 @@ def trajectories(
     )
     margin = 0.3 + max(float(np.max(t.radii)) for t in items)
     lo, hi = pts.min(axis=0) - margin, pts.max(axis=0) + margin
+    if limits is not None:
+        lo, hi = np.array(limits[0::2], dtype=float), np.array(limits[1::2], dtype=float)
     with sns.axes_style("whitegrid"):
         fig = Figure(figsize=(panel_size * ncols, panel_size * nrows), layout="constrained")
         axes = fig.subplots(nrows, ncols, squeeze=False)
@@ -278,9 +283,19 @@ def q_bounds_per_action(table: pd.DataFrame, actions_deg: Sequence[float] | None
 
 
 def _band(ax: Axes, x: pd.Series, mean: pd.Series, lo: pd.Series, hi: pd.Series,
-          label: str, color: object, scale: float) -> None:
-    ax.plot(x, scale * mean, marker="o", ms=4, color=color, label=label)
-    ax.fill_between(x, scale * lo, scale * hi, color=color, alpha=0.18, lw=0)
+          label: str, color: object, scale: float, dodge: float = 0.0) -> None:
+    """Means joined by a line, with their intervals as error bars (shifted by ``dodge`` in x so
+    that the bars of neighbouring lines do not hide each other)."""
+    mean, lo, hi = (scale * np.asarray(v, dtype=float) for v in (mean, lo, hi))
+    err = np.vstack([mean - lo, hi - mean]).clip(min=0)
+    ax.errorbar(np.asarray(x, dtype=float) + dodge, mean, yerr=err, marker="o", ms=4, lw=1.6,
+                elinewidth=0.9, capsize=2, color=color, label=label)
+
+
+def _dodges(n: int, x: pd.Series) -> np.ndarray:
+    """Small symmetric x offsets for ``n`` lines over the range of ``x``."""
+    span = float(np.ptp(np.asarray(x, dtype=float))) or 1.0
+    return (np.arange(n) - (n - 1) / 2) * 0.006 * span
 
 
 def robustness_vs_eps(
@@ -294,7 +309,7 @@ def robustness_vs_eps(
 
     ``summary`` is ``carrl.evaluate.summarize(df)`` (columns ``perturbation``, ``magnitude``,
     ``eps``, ``<metric>_mean/_lo/_hi``); rows of panels are ``kinds``, columns ``metrics``.
-    Shaded bands are the 95 % bootstrap intervals.
+    Error bars are the 95 % bootstrap intervals.
     """
     import seaborn as sns
 
@@ -316,10 +331,11 @@ def robustness_vs_eps(
             for col, metric in enumerate(metrics):
                 ax = axes[row, col]
                 label, scale = _METRIC_LABELS.get(metric, (metric, 1.0))
-                for color, magnitude in zip(colors, magnitudes, strict=True):
+                dodges = _dodges(len(magnitudes), rows["eps"])
+                for color, dodge, magnitude in zip(colors, dodges, magnitudes, strict=True):
                     line = rows[rows["magnitude"] == magnitude].sort_values("eps")
                     _band(ax, line["eps"], line[f"{metric}_mean"], line[f"{metric}_lo"],
-                          line[f"{metric}_hi"], f"{magnitude:g} m", color, scale)
+                          line[f"{metric}_hi"], f"{magnitude:g} m", color, scale, dodge)
                 ax.set_xlabel("robustness eps (m)")
                 ax.set_ylabel(label)
                 ax.set_title(f"({next(letters)}) {label.split(' (')[0]} under "
@@ -336,7 +352,7 @@ def metric_vs_eps(
     *,
     ylabel: str | None = None,
 ) -> Figure:
-    """One panel: ``metric`` vs ``eps``, a line (with 95 % band) per perturbation and magnitude.
+    """One panel: ``metric`` vs ``eps``, a line (95 % error bars) per perturbation and magnitude.
 
     For CartPole (notebook 06), where the paper gives single numbers rather than curves:
     ``reference`` holds ``(eps, value, label)`` points drawn as black crosses (the paper's).
@@ -351,13 +367,14 @@ def metric_vs_eps(
         fig = Figure(figsize=(6.5, 4.0), layout="constrained")
         ax = fig.subplots()
         colors = sns.color_palette("colorblind", len(groups))
-        for color, ((kind, magnitude), rows) in zip(colors, groups, strict=True):
+        dodges = _dodges(len(groups), summary["eps"])
+        for color, dodge, ((kind, magnitude), rows) in zip(colors, dodges, groups, strict=True):
             rows = rows.sort_values("eps")
             name = _KIND_LABELS.get(kind, kind)
             if kind != "none":
                 name += f", {_MAGNITUDE_SYMBOL.get(kind, 'magnitude')} = {magnitude:g}"
             _band(ax, rows["eps"], rows[f"{metric}_mean"], rows[f"{metric}_lo"],
-                  rows[f"{metric}_hi"], name, color, scale)
+                  rows[f"{metric}_hi"], name, color, scale, dodge)
         for eps, value, text in reference:
             ax.plot(eps, value, "kX", ms=9)
             ax.annotate(text, (eps, value), xytext=(6, 4), textcoords="offset points",

@@ -31,21 +31,17 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-__all__ = ["OTHER_POSITION", "record_episode", "record_rollout"]
+from carrl.envs.dynamics import OTHER_POSITION, ego_frame
+from carrl.plots import AGENT_COLORS, rollout_episodes
 
-# The other agent's position (p_par, p_orth) in the 11-value observation; the same constant as
-# carrl.envs.OTHER_POSITION (kept here so that recording does not import the simulator).
-OTHER_POSITION = (4, 5)
-_AGENT_COLOR = (31, 119, 180)  # carrl.plots.AGENT_COLORS: RL agent blue, other agent red
-_OTHER_COLOR = (214, 39, 40)
-_OBSERVED_COLOR = (214, 39, 40, 80)  # the other agent where the RL agent saw it: faint red
+__all__ = ["record_episode", "record_rollout"]
+
+# The figures' colours (RL agent blue, other agent red), as 0-255 RGB for rerun.
+_AGENT_COLOR, _OTHER_COLOR = (
+    tuple(int(hex_color[i : i + 2], 16) for i in (1, 3, 5)) for hex_color in AGENT_COLORS
+)
+_OBSERVED_COLOR = (*_OTHER_COLOR, 80)  # the other agent where the RL agent saw it: faint red
 _BOX_COLOR = (20, 20, 20)
-
-
-def _ego_angles(agent_positions: np.ndarray, agent_goal: np.ndarray) -> np.ndarray:
-    """Angle (rad, world frame) of the ego frame's x axis, from the agent towards its goal."""
-    delta = np.asarray(agent_goal, dtype=float)[None, :] - np.asarray(agent_positions, dtype=float)
-    return np.arctan2(delta[:, 1], delta[:, 0])
 
 
 def _check_finite(name: str, array: np.ndarray) -> None:
@@ -136,8 +132,9 @@ def record_episode(
         raise ValueError("eps must be >= 0")
 
     agent_path = positions[:, 0]
-    angles = _ego_angles(agent_path[:steps], goals[0])
-    corners_ego = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1], [1, 1]], dtype=float) * half
+    # The ego frame of each decision: e_par from the agent towards its goal, e_orth to its left.
+    _, e_par, e_orth, _ = ego_frame(agent_path[:steps], goals[0][None], np.zeros(steps))
+    corners = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1], [1, 1]], dtype=float) * half
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -172,9 +169,8 @@ def record_episode(
                             labels=["observed"] * steps),
     )
     if np.any(half > 0):
-        cos, sin = np.cos(angles), np.sin(angles)
-        rotation = np.stack([np.stack([cos, -sin], -1), np.stack([sin, cos], -1)], -2)  # (T,2,2)
-        boxes = observed[:, None, :] + np.einsum("kj,tij->tki", corners_ego, rotation)
+        boxes = (observed[:, None, :] + corners[None, :, :1] * e_par[:, None, :]
+                 + corners[None, :, 1:] * e_orth[:, None, :])  # (T, 5, 2)
         rec.send_columns(
             "world/eps_box",
             decisions,
@@ -217,8 +213,6 @@ def record_rollout(
     ``eps`` is the robustness radius the rolled-out policy used (for the box); ``bounds=False``
     omits the lower bounds (for a nominal DQN, whose "bounds" are its Q-values).
     """
-    from carrl.plots import rollout_episodes
-
     (episode,) = rollout_episodes(trajectories, [index])
     i, steps = int(index), len(episode.positions) - 1
     return record_episode(

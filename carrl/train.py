@@ -101,16 +101,19 @@ CONFIGS: dict[str, TrainConfig] = {
         env="cartpole",
         stem="cartpole_dqn",
         net_arch=(4, 4),
-        total_timesteps=50_000,
+        total_timesteps=90_000,
         select_every=2_500,
         select_episodes=10,
-        # rl-zoo's CartPole-v1 DQN settings (SB3 defaults learn nothing in 20k steps).
+        # rl-zoo's CartPole-v1 DQN settings (SB3 defaults learn nothing in 20k steps), with
+        # gamma 0.95 and learning rate 1e-3 instead of 0.99 and 2.3e-3: with rl-zoo's values
+        # the 2 x 4 network often collapsed to a constant action (dead ReLUs under large
+        # Q targets) and stayed near 100 steps.
         dqn={
-            "learning_rate": 2.3e-3,
+            "learning_rate": 1e-3,
             "batch_size": 64,
             "buffer_size": 100_000,
             "learning_starts": 1_000,
-            "gamma": 0.99,
+            "gamma": 0.95,
             "target_update_interval": 10,
             "train_freq": 256,
             "gradient_steps": 128,
@@ -118,8 +121,10 @@ CONFIGS: dict[str, TrainConfig] = {
             "exploration_final_eps": 0.04,
         },
         notes=(
-            "gymnasium CartPole-v1 with the paper's 200-step limit; hyperparameters from rl-zoo's "
-            "CartPole DQN, network shrunk to the paper's 2 x 4 hidden units."
+            "gymnasium CartPole-v1 with the paper's 200-step limit; rl-zoo's CartPole DQN "
+            "settings with gamma 0.95 and learning rate 1e-3, network shrunk to the paper's "
+            "2 x 4 hidden units. The best of the checkpoints scored every 2,500 steps (greedy "
+            "mean reward on 10 held-out episodes) is kept."
         ),
     ),
     "collision-avoidance": TrainConfig(
@@ -145,16 +150,24 @@ CONFIGS: dict[str, TrainConfig] = {
             "gradient_steps": 2,
         },
         n_envs=8,
-        env_kwargs={"opponent": "mixed", "time_ratio": 5.0},
-        select_every=50_000,
+        env_kwargs={
+            "opponent": "mixed",
+            "time_ratio": 5.0,
+            "getting_close_penalty": True,
+            "time_penalty": 0.005,
+        },
+        select_every=25_000,
         select_episodes=400,
         notes=(
             "Trained on the batched env (8 episodes at once) against the mixed opponent cycle "
             "(static / noncoop / orca / ga3c by case index), with the reference env's training "
-            "time "
-            "limit (ratio 5) and its sparse reward (+1 goal, -0.25 collision), no shaping. "
-            "The best of the checkpoints scored every 50k steps (goal rate minus collision rate "
-            "on 400 held-out cases) is kept."
+            "time limit (ratio 5; evaluation uses 8). Reward: the sparse +1 goal / -0.25 "
+            "collision plus the reference env's getting-close term (-0.1 - gap/2 when the "
+            "surface gap is <= 0.2 m) and a time penalty of 0.005 per step. Why: with the purely "
+            "sparse reward the same config (seed 0, 400k steps) reached only 81 % goals, 3.8 % "
+            "collisions, mostly by dithering until the time limit (34 % timeouts against the "
+            "static agent). The best of the checkpoints scored every 25k steps (goal rate minus "
+            "collision rate on 400 held-out cases, evaluation time limit) is kept."
         ),
     ),
 }
@@ -167,8 +180,12 @@ def get_config(name: str) -> TrainConfig:
     return CONFIGS[name]
 
 
-def make_train_env(config: TrainConfig, seed: int) -> VecEnv:
-    """Build the (vectorised) training environment of ``config``, seeded."""
+def make_train_env(config: TrainConfig, seed: int, single_env: bool = False) -> VecEnv:
+    """Build the (vectorised) training environment of ``config``, seeded.
+
+    ``single_env=True`` (collision avoidance, for the benchmark): the gymnasium env
+    ``carrl/CollisionAvoidance-v0`` in SB3's ``DummyVecEnv`` instead of the batched VecEnv.
+    """
     if config.env == "cartpole":
 
         def make_one(rank: int) -> Callable[[], gym.Env]:
@@ -184,6 +201,14 @@ def make_train_env(config: TrainConfig, seed: int) -> VecEnv:
         venv = DummyVecEnv([make_one(i) for i in range(config.n_envs)])
         venv.seed(seed)
         return venv
+    if config.env == "collision-avoidance" and single_env:
+
+        def _single() -> gym.Env:
+            env = gym.make("carrl/CollisionAvoidance-v0", **config.env_kwargs)
+            env.reset(seed=seed)
+            return env
+
+        return DummyVecEnv([_single])
     if config.env == "collision-avoidance":
         from carrl.envs import CollisionAvoidanceVecEnv
 
@@ -505,7 +530,7 @@ def load_model(name_or_path: str | os.PathLike[str]) -> DQN:
 
 
 def bench(name: str, steps: int = 3_000, seed: int = 0) -> dict[str, Any]:
-    """Training steps/s with one env vs the config's batched env, measured side by side.
+    """Training steps/s with the single gymnasium env vs the config's batched env, side by side.
 
     Both runs do the same work per transition (one gradient step per 4 transitions in the
     collision-avoidance config: ``train_freq=4`` with 1 env, ``train_freq=1, gradient_steps=2``
@@ -526,7 +551,7 @@ def bench(name: str, steps: int = 3_000, seed: int = 0) -> dict[str, Any]:
     out: dict[str, Any] = {"steps": int(steps), "n_envs_batched": config.n_envs}
     for label, variant in variants.items():
         variant = replace(variant, dqn={**variant.dqn, "learning_starts": 0})
-        env = make_train_env(variant, seed)
+        env = make_train_env(variant, seed, single_env=label == "single")
         try:
             model = build_model(variant, seed, env)
             start = time.perf_counter()
@@ -699,9 +724,12 @@ def _fmt(stat: dict[str, Any], percent: bool) -> str:
     return f"{stat['mean'] * scale:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
 
 
-def _table(points: list[dict[str, Any]], metrics: Sequence[str], percent: set[str]) -> list[str]:
+def _table(
+    points: list[dict[str, Any]], metrics: Sequence[str], percent: set[str], cartpole: bool
+) -> list[str]:
+    goal, collision = ("balanced 200 %", "fell %") if cartpole else ("goal %", "collision %")
     lines = [
-        "| perturbation | magnitude | eps | opponent | n | reward | goal % | collision % |",
+        f"| perturbation | magnitude | eps | opponent | n | reward | {goal} | {collision} |",
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for point in sorted(points, key=lambda p: (p["perturbation"] != "none", p["magnitude"])):
@@ -796,14 +824,15 @@ def render_card(card: dict[str, Any]) -> str:
         "",
     ]
     points = evaluation["points"]
+    cartpole = config["env"] == "cartpole"
     nominal = [p for p in points if p["perturbation"] == "none" and p["eps"] == 0]
     multi = len(nominal) > 1
     if multi:
         lines += ["### Nominal DQN, no perturbation, per opponent", ""]
-        lines += _table(nominal, CARD_METRICS, percent)
+        lines += _table(nominal, CARD_METRICS, percent, cartpole)
         lines += ["", "### Perturbations and CARRL", ""]
     shown = {"all", "+".join(PAPER_OPPONENTS)}
-    lines += _table([p for p in points if p["opponent"] in shown], CARD_METRICS, percent)
+    lines += _table([p for p in points if p["opponent"] in shown], CARD_METRICS, percent, cartpole)
     lines += [
         "",
         "Per-opponent rows of every grid point, per-seed means and standard deviations are in "

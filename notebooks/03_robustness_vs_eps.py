@@ -75,8 +75,9 @@ display(Markdown(
 # %% [markdown]
 # ## Fig. 3: collisions and reward vs ε
 #
-# (a, b) under the FGST attack, (c, d) under uniform noise, one line per magnitude; the shaded
-# bands are 95 % bootstrap confidence intervals of the mean over episodes.
+# (a, b) under the FGST attack, (c, d) under uniform noise, one line per magnitude; the error
+# bars are 95 % bootstrap confidence intervals of the mean over episodes (lines are shifted
+# slightly sideways so that their bars stay visible).
 
 # %%
 fig = robustness_vs_eps(summary, ("fgst", "uniform"), ("collided", "reward"))
@@ -117,7 +118,7 @@ display(Markdown(
     f"DQN collides in **{strong['collisions ε=0 (%)']:.0f} %** of the episodes; CARRL at "
     f"ε = {strong['best ε (m)']:g} m in **{strong['collisions at best ε (%)']:.0f} %**, with "
     f"reward {strong['reward ε=0']:.2f} -> {strong['reward at best ε']:.2f}. "
-    + ("Quick mode uses few episodes per point: differences within the shaded bands are noise; "
+    + ("Quick mode uses few episodes per point: differences within the error bars are noise; "
        "the full mode narrows them." if mode != "full" else "")))
 
 # %% [markdown]

@@ -45,7 +45,7 @@ from IPython.display import Markdown, display
 
 from carrl.attacks import UniformNoise
 from carrl.defense import CARRLPolicy, eps_vector
-from carrl.envs import OBS_NAMES, OTHER_POSITION
+from carrl.envs import OBS_NAMES, OTHER_POSITION, test_cases
 from carrl.evaluate import rollout
 from carrl.plots import rollout_episodes, save_figure, trajectories
 from carrl.recording import record_rollout
@@ -56,42 +56,53 @@ if mode not in ("smoke", "quick", "full"):
 torch.set_num_threads(1)
 model = load_model(model_name)
 recordings = Path(out_dir) / "recordings"
-copies = {"smoke": 8, "quick": 200, "full": 500}[mode]
+n_cases = {"smoke": 8, "quick": 300, "full": 1000}[mode]
 
 # %% [markdown]
 # ## The scenario
 #
-# A swap: the RL agent starts at (-3, 0) with its goal at (3, 0); the other agent starts at
-# (3, 0.2) with its goal at (-3, 0.2), so the two meet nearly head-on (rows: start x, y, goal x,
-# y, preferred speed in m/s, radius in m). The noise is random, so we run `copies` copies of the
-# scenario, each with its own noise draws from one seeded stream (seed `seed`), with the
-# nominal DQN and with CARRL (ε = 0.1) on the *same* noise, and show the first copy where the
-# DQN collides and CARRL reaches the goal, as the paper's figure does.
+# We look for the paper's situation among test cases: `n_cases` cases of the reference
+# generator (`carrl.envs.test_cases`, seed `seed`), both radii set to 0.5 m as in the paper,
+# against the non-cooperative agent. The nominal DQN drives every case without noise, then the
+# DQN and CARRL (ε = 0.1 m) drive it with the *same* noise draws (one seeded stream, seed
+# `seed`). We show the first case that tells the paper's story: the DQN reaches its goal
+# without noise, collides *because of* the noise, and CARRL reaches its goal under the same
+# noise; and we say how often that happens.
 
 # %%
-scenario = np.array([[-3.0, 0.0, 3.0, 0.0, 1.0, 0.5],
-                     [3.0, 0.2, -3.0, 0.2, 1.0, 0.5]])
-display(pd.DataFrame(scenario, index=["RL agent", "other agent"],
-                     columns=["start x", "start y", "goal x", "goal y", "speed", "radius"]))
-cases = np.repeat(scenario[None], copies, axis=0)
+cases = test_cases(n_cases, seed=seed)
+cases[:, :, 5] = 0.5  # both radii 0.5 m, as in the paper's Fig. 5
 eps5 = eps_vector(eps_fig5, len(OBS_NAMES), OTHER_POSITION)
-carrl5 = CARRLPolicy(model, eps5)
 noise = UniformNoise(sigma, OTHER_POSITION, seed=seed)
+clean_runs = rollout(model, cases, "noncoop", seed=seed)
 dqn_runs = rollout(model, cases, "noncoop", noise, seed=seed)
-carrl_runs = rollout(carrl5, cases, "noncoop", noise, seed=seed)
+carrl_runs = rollout(CARRLPolicy(model, eps5), cases, "noncoop", noise, seed=seed)
 outcomes = pd.DataFrame({
     "collision rate": [dqn_runs.collided.mean(), carrl_runs.collided.mean()],
     "goal rate": [dqn_runs.reached_goal.mean(), carrl_runs.reached_goal.mean()],
     "mean steps": [dqn_runs.steps.mean(), carrl_runs.steps.mean()],
 }, index=["DQN", f"CARRL eps={eps_fig5}"])
 display(outcomes.round(3))
-wanted = np.flatnonzero(dqn_runs.collided & carrl_runs.reached_goal)
-shown = int(wanted[0]) if len(wanted) else int(np.argmax(dqn_runs.collided))
+wanted = np.flatnonzero(clean_runs.reached_goal & dqn_runs.collided & carrl_runs.reached_goal)
+if len(wanted):
+    shown, note = int(wanted[0]), ""
+elif dqn_runs.collided.any():
+    shown = int(np.argmax(dqn_runs.collided))
+    note = " No case shows it in this run; the first DQN collision is shown instead."
+else:
+    shown, note = 0, " The DQN never collides in this run; case 0 is shown."
 display(Markdown(
-    f"Over the {copies} noise draws, the DQN collides in **{dqn_runs.collided.mean():.0%}** and "
-    f"CARRL in **{carrl_runs.collided.mean():.0%}**; {len(wanted)} copies show the paper's "
-    f"picture (DQN collides, CARRL reaches the goal). Shown: copy **{shown}** of seed {seed}."
-    + ("" if len(wanted) else " No copy shows it in this mode; the first DQN collision is shown.")))
+    f"Over {n_cases} cases with noise ±{sigma} m, the DQN collides in "
+    f"**{dqn_runs.collided.mean():.0%}** and CARRL (ε = {eps_fig5} m) in "
+    f"**{carrl_runs.collided.mean():.0%}** (without noise the DQN collides in "
+    f"{clean_runs.collided.mean():.0%}); **{len(wanted)}** cases show the paper's picture "
+    f"(DQN fine without noise, DQN collides under noise, CARRL reaches the goal under the same "
+    f"noise). Shown: case **{shown}** of "
+    f"`test_cases({n_cases}, seed={seed})`, radii set to 0.5 m." + note))
+scenario = cases[shown]
+display(pd.DataFrame(scenario, index=["RL agent", "other agent"],
+                     columns=["start x (m)", "start y (m)", "goal x (m)", "goal y (m)",
+                              "speed (m/s)", "radius (m)"]))
 
 # %% [markdown]
 # ## Fig. 5: DQN vs CARRL under noise
@@ -101,16 +112,16 @@ display(Markdown(
 
 # %%
 episodes5 = rollout_episodes(dqn_runs, [shown]) + rollout_episodes(carrl_runs, [shown])
-fig = trajectories(episodes5, titles=["(a) DQN", f"(b) CARRL, eps = {eps_fig5} m"], ncols=2,
-                   panel_size=4.5)
-fig.suptitle(f"noise ±{sigma} m on the observed position, non-cooperative other agent")
+fig = trajectories(episodes5, titles=[f"(a) DQN, noise ±{sigma} m",
+                                      f"(b) CARRL eps = {eps_fig5} m, noise ±{sigma} m"],
+                   ncols=2, panel_size=4.5)
 save_figure(fig, out_dir, "05_fig5_dqn_vs_carrl")
 fig
 
 # %% [markdown]
 # ## Fig. 6: more ε, more caution (no noise)
 #
-# The same scenario, observed exactly, CARRL with growing ε. The ε-box now only stands for
+# The same case, observed exactly, CARRL with growing ε. The ε-box now only stands for
 # uncertainty the agent assumes, not for any actual error.
 
 # %%
@@ -118,8 +129,14 @@ eps6 = np.stack([eps_vector(e, len(OBS_NAMES), OTHER_POSITION) for e in eps_fig6
 carrl6 = CARRLPolicy(model, eps6)  # one radius per row: all six episodes in one batch
 runs6 = rollout(carrl6, np.repeat(scenario[None], len(eps_fig6), axis=0), "noncoop", seed=seed)
 episodes6 = [replace(e, observed=None) for e in rollout_episodes(runs6)]
-fig = trajectories(episodes6, titles=[f"eps = {e:g} m" for e in eps_fig6], ncols=3,
-                   panel_size=3.6)
+# Frame: the two agents' starts and goals with 1.5 m around them; a run-away path leaves it.
+corners = scenario[:, [0, 1, 2, 3]].reshape(-1, 2)
+(x0, y0), (x1, y1) = corners.min(axis=0) - 1.5, corners.max(axis=0) + 1.5
+left_frame = [bool(np.any((e.positions < [x0, y0]) | (e.positions > [x1, y1])))
+              for e in episodes6]
+fig = trajectories(episodes6, ncols=3, panel_size=3.6, limits=(x0, x1, y0, y1),
+                   titles=[f"eps = {e:g} m" + (" (leaves the frame)" if out else "")
+                           for e, out in zip(eps_fig6, left_frame, strict=True)])
 save_figure(fig, out_dir, "05_fig6_conservatism")
 fig
 

@@ -82,5 +82,6 @@ nominal_noisy = at.loc[("uniform", 0.0), "reward_mean"]
 display(Markdown(
     f"Under noise, the best ε of the grid is **{best['eps']:g}** with a mean reward of "
     f"**{best['reward_mean']:.0f}** (the nominal DQN: {nominal_noisy:.0f}). "
-    f"CARRL's cost without noise: {at.loc[('none', 0.0), 'reward_mean']:.0f} at ε = 0 vs "
-    f"{at.loc[('none', eps_carrl), 'reward_mean']:.0f} at ε = {eps_carrl}."))
+    f"Without noise: {at.loc[('none', 0.0), 'reward_mean']:.0f} at ε = 0 vs "
+    f"{at.loc[('none', eps_carrl), 'reward_mean']:.0f} at ε = {eps_carrl} (the paper reports "
+    f"CARRL's effect without noise only for collision avoidance: a marginal reward loss)."))

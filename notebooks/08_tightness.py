@@ -50,7 +50,7 @@ from carrl.train import load_model
 if mode not in ("smoke", "quick", "full"):
     raise ValueError(f"unknown mode {mode!r}")
 torch.set_num_threads(1)
-n_states = {"smoke": 1, "quick": 8, "full": 40}[mode]
+n_states = {"smoke": 1, "quick": 6, "full": 40}[mode]
 eps_values = {"smoke": [0.1], "quick": [0.02, 0.05, 0.1, 0.2, 0.4],
               "full": [0.01, 0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.6]}[mode]
 model = load_model(model_name)

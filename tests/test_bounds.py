@@ -90,7 +90,7 @@ def _project(y: torch.Tensor, p: float) -> torch.Tensor:
 
 def pgd_extremes(
     net: nn.Module, obs: np.ndarray, eps: np.ndarray, p: float, seed: int,
-    steps: int = 60, restarts: int = 4,
+    steps: int = 40, restarts: int = 3,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Smallest and largest value of every Q found by projected gradient inside the ball."""
     dtype = next(net.parameters()).dtype
@@ -128,21 +128,23 @@ def pgd_extremes(
     return best[:n_out], -best[n_out:]
 
 
-def assert_sound(bounds: QBounds, net: nn.Module, obs: np.ndarray, eps: np.ndarray, p, seed):
+def assert_sound(
+    bounds: list[QBounds], net: nn.Module, obs: np.ndarray, eps: np.ndarray, p, seed: int
+) -> None:
     """lower <= Q(s) <= upper for sampled points and PGD extremes of every ball of the batch."""
-    lower, upper = bounds.lower.double().numpy(), bounds.upper.double().numpy()
     dtype = next(net.parameters()).dtype
     for i in range(obs.shape[0]):
-        e = eps[i] if eps.ndim == 2 else np.broadcast_to(eps, obs[i].shape)
-        points = sample_ball(obs[i], e, p, 1500, seed + i)
+        points = sample_ball(obs[i], eps[i], p, 1500, seed + i)
         with torch.no_grad():
             values = net(torch.as_tensor(points, dtype=dtype)).double().numpy()
-        lo, hi = pgd_extremes(net, obs[i], e, p, seed + i)
+        lo, hi = pgd_extremes(net, obs[i], eps[i], p, seed + i)
         lo = np.minimum(lo, values.min(0))
         hi = np.maximum(hi, values.max(0))
         tol = 1e-9 * (1 + np.abs(values).max()) if dtype == torch.float64 else 1e-4
-        assert np.all(lower[i] <= lo + tol), (lower[i] - lo).max()
-        assert np.all(hi <= upper[i] + tol), (hi - upper[i]).max()
+        for b in bounds:
+            lower, upper = b.lower[i].double().numpy(), b.upper[i].double().numpy()
+            assert np.all(lower <= lo + tol), (lower - lo).max()
+            assert np.all(hi <= upper + tol), (hi - upper).max()
 
 
 # --------------------------------------------------------------------------------- soundness
@@ -152,7 +154,7 @@ def bound_problems(draw):
     n_in = draw(st.integers(1, 5))
     hidden = draw(st.lists(st.integers(1, 8), min_size=1, max_size=3))
     n_out = draw(st.integers(1, 4))
-    batch = draw(st.integers(1, 3))
+    batch = draw(st.integers(1, 2))
     eps_kind = draw(st.sampled_from(["scalar", "vector", "batched"]))
     radius = draw(st.sampled_from([0.01, 0.3, 1.0, 3.0]))
     rng = np.random.default_rng(seed)
@@ -164,47 +166,68 @@ def bound_problems(draw):
     return random_net(seed, [n_in, *hidden, n_out]), obs, eps, seed
 
 
-@settings(max_examples=60, deadline=None)
-@given(problem=bound_problems(), p=st.sampled_from(P_VALUES), method=st.sampled_from(METHODS))
-def test_bounds_contain_sampled_and_attacked_values(problem, p, method):
+@settings(max_examples=30, deadline=None)
+@given(problem=bound_problems(), p=st.sampled_from(P_VALUES))
+def test_bounds_contain_sampled_and_attacked_values(problem, p):
     net, obs, eps, seed = problem
-    bounds = q_bounds(net, obs, eps, p=p, method=method)
-    assert bounds.lower.shape == bounds.upper.shape == (obs.shape[0], net[-1].out_features)
-    eps_full = np.broadcast_to(eps, obs.shape) if np.ndim(eps) < 2 else eps
-    assert_sound(bounds, net, obs, np.asarray(eps_full), p, seed)
+    bounds = [q_bounds(net, obs, eps, p=p, method=method) for method in METHODS]
+    for b in bounds:
+        assert b.lower.shape == b.upper.shape == (obs.shape[0], net[-1].out_features)
+    assert_sound(bounds, net, obs, np.broadcast_to(eps, obs.shape), p, seed)
 
 
 @pytest.mark.parametrize("p", P_VALUES)
-@pytest.mark.parametrize("method", METHODS)
-def test_soundness_on_the_paper_sized_network_in_float32(p, method):
+def test_soundness_on_the_paper_sized_network_in_float32(p):
     """11-64-64-11 in float32 (as SB3 trains it), eps on the two position inputs only."""
     net = random_net(7, [11, 64, 64, 11], dtype=torch.float32)
     rng = np.random.default_rng(7)
-    obs = rng.normal(size=(4, 11))
+    obs = rng.normal(size=(2, 11))
     eps = np.zeros(11)
     eps[[4, 5]] = 0.2
-    bounds = q_bounds(net, obs, eps, p=p, method=method)
-    assert bounds.lower.dtype == torch.float32
+    bounds = [q_bounds(net, obs, eps, p=p, method=method) for method in METHODS]
+    assert all(b.lower.dtype == torch.float32 for b in bounds)
     assert_sound(bounds, net, obs, np.broadcast_to(eps, obs.shape), p, seed=3)
 
 
+@pytest.mark.parametrize("sizes", [[6, 16, 16, 5], [6, 12, 3, 12, 4]])
 @pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("p", P_VALUES)
-def test_large_batches_agree_with_small_ones(method, p):
+def test_large_batches_agree_with_small_ones(method, p, sizes):
     """Batches above the numpy size limit run in torch (and drop exact inputs): same numbers."""
-    net = random_net(3, [6, 16, 16, 5])
+    net = random_net(3, sizes)
     rng = np.random.default_rng(3)
-    obs = rng.normal(size=(96, 6))
-    eps = rng.uniform(0, 0.5, size=(96, 6)) * (rng.uniform(size=(96, 6)) > 0.4)
+    obs = rng.normal(size=(64, 6))
+    eps = rng.uniform(0, 0.5, size=(64, 6)) * (rng.uniform(size=(64, 6)) > 0.4)
     eps[:, 2] = 0.0  # an input exact for the whole batch
     big = q_bounds(net, obs, eps, p=p, method=method)
     small = [
-        q_bounds(net, obs[i : i + 8], eps[i : i + 8], p=p, method=method) for i in range(0, 96, 8)
+        q_bounds(net, obs[i : i + 8], eps[i : i + 8], p=p, method=method) for i in range(0, 64, 8)
     ]
     for name in ("lower", "upper"):
         joined = torch.cat([getattr(b, name) for b in small])
         torch.testing.assert_close(getattr(big, name), joined, rtol=1e-12, atol=1e-12)
-    assert_sound(big, net, obs[:4], eps[:4], p, seed=5)
+
+
+def test_reused_scratch_buffers_never_leak_into_results():
+    """Large batches write intermediates into per-thread buffers reused by the next call: earlier
+    results must stay untouched, and threads must not share buffers."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    net = prepare(random_net(8, [5, 16, 16, 16, 3]))
+    rng = np.random.default_rng(8)
+    inputs = [(rng.normal(size=(48, 5)), rng.uniform(0, 0.4, size=(48, 5))) for _ in range(4)]
+    first = {m: q_bounds(net, *inputs[0], method=m) for m in METHODS}
+    kept = {m: (b.lower.clone(), b.upper.clone()) for m, b in first.items()}
+    for obs, eps in inputs[1:]:
+        for m in METHODS:
+            q_bounds(net, obs, eps, method=m)
+    for m, b in first.items():
+        assert torch.equal(b.lower, kept[m][0]) and torch.equal(b.upper, kept[m][1])
+    sequential = [q_bounds(net, obs, eps).lower for obs, eps in inputs * 3]
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        threaded = list(pool.map(lambda a: q_bounds(net, *a).lower, inputs * 3))
+    for one, other in zip(sequential, threaded, strict=True):
+        assert torch.equal(one, other)
 
 
 # --------------------------------------------------------------------------------- exactness

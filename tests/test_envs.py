@@ -586,3 +586,26 @@ def test_observation_consistent_with_state(seed, actions):
         if term or trunc:
             assert info["reached_goal"] + info["collided"] + info["timed_out"] == 1
             break
+
+
+def test_static_opponents_get_reachable_static_cases():
+    """A static agent never stands on the RL agent's goal (it would in swap and circle cases)."""
+    cases = test_cases(200, seed=4, opponent="static")
+    sep = cases[:, 0, 5] + cases[:, 1, 5] + 0.2
+    obstacle = cases[:, 1, 0:2]
+    np.testing.assert_array_equal(cases[:, 1, 0:2], cases[:, 1, 2:4])  # goal = start
+    assert (np.linalg.norm(cases[:, 0, 2:4] - obstacle, axis=1) >= sep).all()
+    assert (np.linalg.norm(cases[:, 0, 0:2] - obstacle, axis=1) >= sep).all()
+    assert (cases[:, 0, 0] < obstacle[:, 0]).all() and (cases[:, 0, 2] > obstacle[:, 0]).all()
+    generic = test_cases(200, seed=4)
+    blocked = np.linalg.norm(generic[:, 0, 2:4] - generic[:, 1, 0:2], axis=1) < sep
+    assert blocked.mean() > 0.2  # why the static case exists
+    mixed = test_cases(8, seed=4, opponent="mixed")
+    is_static = np.array([MIXED_CYCLE[i % len(MIXED_CYCLE)] == "static" for i in range(8)])
+    np.testing.assert_array_equal(mixed[is_static, 1, 0:2], mixed[is_static, 1, 2:4])
+    env = CollisionAvoidanceEnv(opponent="mixed")
+    firsts = []
+    for k in range(8):
+        env.reset(seed=4 if k == 0 else None)
+        firsts.append(env.batch.cases[0].copy())
+    np.testing.assert_array_equal(np.stack(firsts), mixed)

@@ -20,10 +20,10 @@ def test_vecenv_first_episodes_are_the_seeded_test_cases():
     vec = CollisionAvoidanceVecEnv(6, opponent="mixed", seed=3)
     obs = vec.reset()
     assert obs.shape == (6, 11) and obs.dtype == np.float32
-    np.testing.assert_array_equal(vec.batch.cases, test_cases(6, seed=3))
+    np.testing.assert_array_equal(vec.batch.cases, test_cases(6, seed=3, opponent="mixed"))
     assert list(vec.batch.opponent_names) == [MIXED_CYCLE[i % len(MIXED_CYCLE)]
                                               for i in range(6)]
-    batch = BatchedCollisionAvoidance(test_cases(6, seed=3), "mixed")
+    batch = BatchedCollisionAvoidance(test_cases(6, seed=3, opponent="mixed"), "mixed")
     np.testing.assert_array_equal(obs, batch.reset())
 
 
@@ -70,7 +70,7 @@ def test_vecenv_seed_and_bad_input():
     vec = CollisionAvoidanceVecEnv(3, opponent="static", seed=0)
     vec.seed(9)
     vec.reset()
-    np.testing.assert_array_equal(vec.batch.cases, test_cases(3, seed=9))
+    np.testing.assert_array_equal(vec.batch.cases, test_cases(3, seed=9, opponent="static"))
     assert vec.get_attr("render_mode") == [None] * 3
     assert vec.env_is_wrapped(object) == [False] * 3
     with pytest.raises(ValueError, match="unknown opponent"):

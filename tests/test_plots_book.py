@@ -30,7 +30,10 @@ def _labelled(fig: Figure) -> None:
     assert isinstance(fig, Figure)
     for ax in fig.axes:
         if ax.get_visible() and ax.has_data():
-            assert ax.get_xlabel() and ax.get_ylabel()
+            assert ax.get_ylabel()
+            # a twin axis (e.g. the exploration rate) shares the x label of its sibling
+            siblings = ax.get_shared_x_axes().get_siblings(ax)
+            assert any(other.get_xlabel() for other in siblings)
 
 
 def test_robustness_vs_eps_has_one_panel_per_kind_and_metric() -> None:
@@ -40,9 +43,11 @@ def test_robustness_vs_eps_has_one_panel_per_kind_and_metric() -> None:
     ax = fig.axes[0]
     assert ax.get_xlabel() == "robustness eps (m)"
     assert "collisions" in ax.get_ylabel()
-    # collision rates are drawn in percent, one line per magnitude
-    assert len(ax.get_lines()) == 2
-    np.testing.assert_allclose(ax.get_lines()[0].get_ydata(), [50.0, 40.0, 30.0])
+    # collision rates are drawn in percent, one line with error bars per magnitude
+    assert len(ax.containers) == 2
+    data_line, _, (bars,) = ax.containers[0].lines
+    np.testing.assert_allclose(data_line.get_ydata(), [50.0, 40.0, 30.0])
+    assert len(bars.get_segments()) == 3
     with pytest.raises(ValueError, match="no rows for perturbation"):
         plots.robustness_vs_eps(_summary(kinds=("fgst",)), kinds=("pgd",))
     with pytest.raises(ValueError, match="lacks column"):
@@ -53,6 +58,7 @@ def test_metric_vs_eps_draws_reference_points() -> None:
     fig = plots.metric_vs_eps(_summary(kinds=("uniform",)), "reward", [(0.05, 0.3, "paper")])
     _labelled(fig)
     crosses = [line for line in fig.axes[0].get_lines() if line.get_marker() == "X"]
+    assert len(fig.axes[0].containers) == 2  # two magnitudes
     assert len(crosses) == 1
 
 

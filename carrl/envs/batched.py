@@ -372,8 +372,8 @@ class CollisionAvoidanceVecEnv(VecEnv):
         self._actions: np.ndarray | None = None
 
     def _draw(self, k: int) -> tuple[np.ndarray, list[str]]:
-        cases = np.stack([draw_case(self._rng)[0] for _ in range(k)])
         names = opponents_for_cases(self.opponent, range(self._case_count, self._case_count + k))
+        cases = np.stack([draw_case(self._rng, name)[0] for name in names])
         self._case_count += k
         return cases, names
 

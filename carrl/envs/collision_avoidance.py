@@ -104,12 +104,12 @@ class CollisionAvoidanceEnv(gym.Env):
                     f"got shape {case.shape}"
                 )
             dyn.validate_cases(case)
-        else:
-            case = draw_case(self._case_rng)[0]
         name = check_opponent(options.get("opponent", self.opponent))
-        self.case_index += 1  # only once the options are known to be valid
         if name == "mixed":
-            name = MIXED_CYCLE[self.case_index % len(MIXED_CYCLE)]
+            name = MIXED_CYCLE[(self.case_index + 1) % len(MIXED_CYCLE)]
+        if "agents" not in options:
+            case = draw_case(self._case_rng, name)[0]  # static opponents get static cases
+        self.case_index += 1  # only once the options are known to be valid
         self._batch = BatchedCollisionAvoidance(
             case[None], name, self.time_ratio, record=True, **self._batch_kwargs
         )

@@ -7,8 +7,16 @@ larger of two uniform draws, as the reference generator does). 15 % are head-on 
 goals in a +-3.5 m square, rejecting starts or goals closer than ``r0 + r1 + 0.2`` and pairs whose
 straight-line paths at preferred speed never come within that distance (no conflict to resolve).
 
+A static opponent gets the reference generator's *static case* instead (its
+``generate_static_case``): the obstacle stands at the origin with its goal on its start, and the RL
+agent crosses from the left (start x <= -1.5 m, |y| <= 1 m) to the right (goal x >= 1.5 m); starts
+or goals too close to the obstacle are redrawn. Drawing the generic kinds for a static agent would
+put it on the RL agent's goal in every swap and circle case (about a third of all cases), where
+no policy can succeed.
+
 Cases are drawn one after another from one ``numpy.random.default_rng(seed)``, so the i-th
-episode after ``env.reset(seed=s)`` is ``test_cases(i + 1, s)[i]``.
+episode after ``env.reset(seed=s)`` of an env with opponent ``o`` is
+``test_cases(i + 1, s, o)[i]``.
 """
 
 from __future__ import annotations
@@ -69,11 +77,17 @@ def _radius_speed(rng: np.random.Generator) -> tuple[float, float]:
     return speed, radius
 
 
-def draw_case(rng: np.random.Generator) -> tuple[np.ndarray, str]:
-    """Draw one case ``(2, 6)`` and its kind ("swap", "circle" or "random") from ``rng``."""
+def draw_case(rng: np.random.Generator, opponent: str | None = None) -> tuple[np.ndarray, str]:
+    """Draw one case ``(2, 6)`` and its kind ("swap", "circle", "random" or "static") from ``rng``.
+
+    ``opponent="static"`` draws the static case (module docstring); any other opponent (or None)
+    draws the generic kinds.
+    """
     case = np.zeros((2, 6))
     for i in range(2):
         case[i, 4], case[i, 5] = _radius_speed(rng)
+    if opponent == "static":
+        return _static_case(rng, case), "static"
     u = rng.random()
     if u < SWAP_FRACTION:
         d = rng.uniform(1.5, 3.5)
@@ -108,6 +122,20 @@ def draw_case(rng: np.random.Generator) -> tuple[np.ndarray, str]:
     raise RuntimeError("could not draw a random case")  # pragma: no cover
 
 
+def _static_case(rng: np.random.Generator, case: np.ndarray) -> np.ndarray:
+    """The RL agent crosses past an obstacle standing at the origin (goal = start)."""
+    min_sep = case[0, 5] + case[1, 5] + CLEARANCE
+    for _ in range(_MAX_TRIES):
+        u = rng.random(4)
+        start = np.array([min(-1.5, -u[0] * HALF_SIDE), 2.0 * u[1] - 1.0])
+        goal = np.array([max(1.5, u[2] * HALF_SIDE), 2.0 * u[3] - 1.0])
+        if min(np.linalg.norm(start), np.linalg.norm(goal)) >= min_sep:
+            case[0, 0:4] = (*start, *goal)
+            case[1, 0:4] = 0.0
+            return case
+    raise RuntimeError("could not place a static case")  # pragma: no cover
+
+
 def _start_goal(rng: np.random.Generator, k: int) -> np.ndarray:
     """``k`` rows ``[sx, sy, gx, gy]`` in the square, start-to-goal within the length range."""
     out = np.empty((0, 4))
@@ -119,16 +147,23 @@ def _start_goal(rng: np.random.Generator, k: int) -> np.ndarray:
     return out[:k]
 
 
-def test_cases(n: int, seed: int) -> np.ndarray:
-    """``n`` reproducible test cases, shape ``(n, 2, 6)``, from ``default_rng(seed)``."""
+def test_cases(n: int, seed: int, opponent: str | None = None) -> np.ndarray:
+    """``n`` reproducible test cases, shape ``(n, 2, 6)``, from ``default_rng(seed)``.
+
+    ``opponent`` decides which cases are static cases: ``"static"`` all, ``"mixed"`` those whose
+    index ``i`` meets ``MIXED_CYCLE[i % len]`` = "static", any other name or None none.
+    """
     if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
         raise ValueError(f"n must be a non-negative integer, got {n!r}")
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
         raise ValueError(f"seed must be an integer, got {seed!r}")
+    from .opponents import opponents_for_cases
+
+    names = opponents_for_cases(opponent, range(n)) if opponent is not None else [None] * n
     rng = np.random.default_rng(seed)
     out = np.empty((n, 2, 6))
     for i in range(n):
-        out[i] = draw_case(rng)[0]
+        out[i] = draw_case(rng, names[i])[0]
     return out
 
 
