@@ -58,7 +58,7 @@ COLUMNS = (
     "collided", "reached_goal", "timed_out", "steps", "certified_rate",
 )
 METRICS = ("reward", "collided", "reached_goal", "timed_out", "steps", "certified_rate")
-SWEEP_FORMAT = 1  # bump when the meaning of cached rows changes
+SWEEP_FORMAT = 2  # bump when the meaning of cached rows changes
 DEFAULT_CACHE = Path(__file__).resolve().parents[1] / ".cache" / "carrl" / "sweeps"
 
 
@@ -154,6 +154,7 @@ def sweep_config(
     time_ratio: float = 8.0,
     pgd_steps: int = 10,
     pgd_step_size: float | None = None,
+    perturbed: Sequence[int] | None = None,
 ) -> tuple[dict[str, Any], torch.nn.Sequential]:
     """Validate a sweep's arguments; return its full configuration (the cache key) and net."""
     if env_id not in ENV_IDS:
@@ -173,6 +174,7 @@ def sweep_config(
         opponent, n_obs = "none", 4
     if n_in != n_obs:
         raise ValueError(f"the network takes {n_in} inputs but {env_id} observations have {n_obs}")
+    perturbed = _perturbed_indices(env_id, perturbed, n_obs)
     seeds = [int(s) for s in seeds]
     if not seeds or len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be a non-empty list of distinct integers, got {seeds}")
@@ -199,6 +201,7 @@ def sweep_config(
         "max_steps": CARTPOLE_MAX_STEPS if env_id == CARTPOLE_ENV else None,
         "pgd_steps": int(pgd_steps),
         "pgd_step_size": None if pgd_step_size is None else float(pgd_step_size),
+        "perturbed": perturbed,
         "model_weights_sha256": _weights_hash(net),
         "model_file_sha256": file_hash,
     }
@@ -303,19 +306,29 @@ def _make_batch(env_id: str, seeds: Sequence[int], episodes: int, opponent: str,
 # The sweep
 
 
-def _mask(env_id: str) -> np.ndarray:
-    if env_id == CA_ENV:
-        from carrl.envs import OTHER_POSITION
+def _perturbed_indices(env_id: str, perturbed: Sequence[int] | None, n_obs: int) -> list[int]:
+    """The observation indices that noise/attacks perturb and CARRL's ``eps`` covers."""
+    if perturbed is None:
+        if env_id == CARTPOLE_ENV:
+            return list(range(n_obs))
+        from carrl.envs import SENSED_POSITION
 
-        return np.asarray(OTHER_POSITION)
-    return np.arange(4)
+        return list(SENSED_POSITION)
+    try:
+        out = sorted({int(i) for i in perturbed})
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"perturbed must be observation indices, got {perturbed!r}") from err
+    if not out or out[0] < 0 or out[-1] >= n_obs:
+        raise ValueError(f"perturbed must be a non-empty subset of 0..{n_obs - 1}, "
+                         f"got {perturbed!r}")
+    return out
 
 
 def _run_block(net: torch.nn.Sequential, policy: CARRLPolicy, config: Mapping[str, Any],
                kind: str, magnitude: float, eps_block: Sequence[float], bar: Any) -> pd.DataFrame:
     """Run every episode of ``eps_block`` x seeds for one perturbation, in one batch."""
     env_id, seeds, E = config["env_id"], config["seeds"], config["episodes_per_seed"]
-    mask = _mask(env_id)
+    mask = np.asarray(config["perturbed"])
     env, opponents = _make_batch(env_id, seeds, E, config["opponent"], config["time_ratio"],
                                  len(eps_block))
     n_rows = len(opponents)
@@ -388,6 +401,7 @@ def sweep(
     time_ratio: float = 8.0,
     pgd_steps: int = 10,
     pgd_step_size: float | None = None,
+    perturbed: Sequence[int] | None = None,
     cache: bool = True,
     cache_dir: str | os.PathLike[str] | None = None,
     refresh: bool = False,
@@ -398,7 +412,8 @@ def sweep(
 
     ``model``: SB3 DQN / ``QNetwork`` / ``nn.Sequential``, a path to an SB3 ``.zip`` or a shipped
     model name (``carrl.train.load_model``). ``env_id``: ``"carrl/CollisionAvoidance-v0"``
-    (perturbation and ``eps`` on ``OTHER_POSITION``; ``opponent`` one of ``carrl.envs.OPPONENTS``,
+    (perturbation and ``eps`` on ``perturbed``, default ``carrl.envs.SENSED_POSITION``: the other
+    agent's position and the gap computed from it; ``opponent`` one of ``carrl.envs.OPPONENTS``,
     default ``"mixed"``: case ``i`` meets ``MIXED_CYCLE[i % len(MIXED_CYCLE)]``, and the row's
     ``opponent`` names the one it met) or ``"CartPole-v1"`` (200-step cap, all 4 dims; ``reward``
     is steps balanced, ``reached_goal`` = balanced to the cap, ``collided`` = fell).
@@ -414,7 +429,7 @@ def sweep(
     config, net = sweep_config(
         model, env_id, eps_values, perturbations, seeds, episodes_per_seed, opponent=opponent,
         p=p, method=method, time_ratio=time_ratio, pgd_steps=pgd_steps,
-        pgd_step_size=pgd_step_size)
+        pgd_step_size=pgd_step_size, perturbed=perturbed)
     path = cache_path(config, cache_dir)
     if cache and not refresh and path.is_file():
         return pd.read_parquet(path)

@@ -303,7 +303,7 @@ def robustness_vs_eps(
     kinds: Sequence[str] = ("fgst", "uniform"),
     metrics: Sequence[str] = ("collided", "reward"),
     *,
-    panel_size: tuple[float, float] = (5.0, 3.5),
+    panel_size: tuple[float, float] = (4.3, 3.2),
 ) -> Figure:
     """The paper's Fig. 3: each metric vs the robustness ``eps``, one line per magnitude.
 

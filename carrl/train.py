@@ -567,7 +567,7 @@ def bench(name: str, steps: int = 3_000, seed: int = 0) -> dict[str, Any]:
 CARD_EVALUATION: dict[str, dict[str, Any]] = {
     "cartpole": {
         "env_id": "CartPole-v1",
-        "eps_values": [0.0, 0.05],
+        "eps_values": [0.0, 0.01, 0.02, 0.05],
         "perturbations": {"none": [0.0], "uniform": [0.25]},
     },
     "collision-avoidance": {
@@ -717,10 +717,9 @@ def _version(module: str) -> str:
     return str(getattr(importlib.import_module(module), "__version__", "?"))
 
 
-def _fmt(stat: dict[str, Any], percent: bool) -> str:
+def _fmt(stat: dict[str, Any], percent: bool, digits: int) -> str:
     scale = 100.0 if percent else 1.0
     lo, hi = (v * scale for v in stat["ci95"])
-    digits = 1
     return f"{stat['mean'] * scale:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
 
 
@@ -739,7 +738,7 @@ def _table(
             f"{point['eps']:g}",
             point["opponent"],
             str(point["n"]),
-        ] + [_fmt(point[m], m in percent) for m in metrics]
+        ] + [_fmt(point[m], m in percent, 1 if cartpole or m in percent else 3) for m in metrics]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 

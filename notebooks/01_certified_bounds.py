@@ -84,9 +84,7 @@ else:  # no close encounter at all (smoke mode): closest approach
     step, episode = (int(v) for v in np.unravel_index(np.argmin(gap), gap.shape))
 obs = traj.observed_obs[step, episode]
 true_obs = traj.true_obs[step, episode]
-display(
-    pd.DataFrame({"true": true_obs, "observed": obs}, index=OBS_NAMES).T.round(3)
-)
+display(pd.DataFrame({"true": true_obs, "observed": obs}, index=OBS_NAMES).round(3))
 display(Markdown(f"Test case {episode} (seed {seed}), decision {step}: the other agent is "
                  f"observed {np.hypot(*(obs[4:6] - true_obs[4:6])):.2f} m away from where it is."))
 

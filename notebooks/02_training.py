@@ -85,6 +85,34 @@ fig = training_curves(logs)
 save_figure(fig, out_dir, "02_training_curves")
 fig
 
+# %% [markdown]
+# ## The greedy policies (from the model cards)
+#
+# Exploration off, the paper's protocol (5 seeds x 100 episodes, `carrl.evaluate.sweep`), no
+# perturbation, as recorded in each model's card (`models/*.json`, regenerated from the shipped
+# files by `python -m carrl.train card NAME`). Means with 95 % bootstrap intervals.
+
+# %%
+def fmt(stat: dict, scale: float = 1.0) -> str:
+    lo, hi = stat["ci95"]
+    return f"{scale * stat['mean']:.3g} [{scale * lo:.3g}, {scale * hi:.3g}]"
+
+
+for name in logs:
+    card = json.loads((models / f"{CONFIGS[name].stem}.json").read_text())
+    rows = []
+    for point in card["evaluation"]["points"]:
+        if point["perturbation"] == "none" and point["eps"] == 0.0:
+            row = {"opponent": point["opponent"], "episodes": point["n"],
+                   "reward": fmt(point["reward"])}
+            if name == "cartpole":  # reward = steps balanced; "goal" = balanced to the cap
+                row["balanced all 200 steps (%)"] = fmt(point["reached_goal"], 100)
+            else:
+                row["goal reached (%)"] = fmt(point["reached_goal"], 100)
+                row["collisions (%)"] = fmt(point["collided"], 100)
+            rows.append(row)
+    display(Markdown(f"**{name}**"), pd.DataFrame(rows).set_index("opponent"))
+
 # %%
 final = {name: log.tail(100) for name, log in logs.items()}
 ca, cp = final["collision-avoidance"], final["cartpole"]
@@ -94,6 +122,6 @@ display(
         f"**{ca['reached_goal'].mean():.0%}** and collided in **{ca['collided'].mean():.0%}** of "
         f"the episodes (with exploration rate {ca['exploration_rate'].iloc[-1]:.3f}); the CartPole "
         f"agent balanced for **{cp['reward'].mean():.0f}** steps on average (paper: 199 for the "
-        f"greedy policy). The greedy evaluation numbers are in the model cards."
+        f"greedy policy); the greedy numbers are in the table above."
     )
 )

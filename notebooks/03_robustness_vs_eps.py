@@ -99,25 +99,25 @@ def claims(summary: pd.DataFrame) -> pd.DataFrame:
         best = g.loc[g["reward_mean"].idxmax()]
         rows.append({
             "perturbation": kind, "magnitude (m)": magnitude,
-            "collisions ε=0 (%)": 100 * nominal["collided_mean"],
+            "collisions % (ε=0)": 100 * nominal["collided_mean"],
             "best ε (m)": best["eps"],
-            "collisions at best ε (%)": 100 * best["collided_mean"],
-            f"collisions ε={last['eps']:g} (%)": 100 * last["collided_mean"],
-            "reward ε=0": nominal["reward_mean"],
-            "reward at best ε": best["reward_mean"],
-            f"reward ε={last['eps']:g}": last["reward_mean"],
+            "collisions % (best ε)": 100 * best["collided_mean"],
+            f"collisions % (ε={last['eps']:g})": 100 * last["collided_mean"],
+            "reward (ε=0)": nominal["reward_mean"],
+            "reward (best ε)": best["reward_mean"],
+            f"reward (ε={last['eps']:g})": last["reward_mean"],
         })
     return pd.DataFrame(rows).set_index(["perturbation", "magnitude (m)"])
 
 
 table = claims(summary)
-display(table.round(3))
+display(table.round({c: 1 if c.startswith("collisions") else 3 for c in table.columns}))
 strong = table.loc[("fgst", max(GRID["fgst"]))]
 display(Markdown(
     f"Under the strongest FGST attack of the grid (eps_adv = {max(GRID['fgst'])} m) the nominal "
-    f"DQN collides in **{strong['collisions ε=0 (%)']:.0f} %** of the episodes; CARRL at "
-    f"ε = {strong['best ε (m)']:g} m in **{strong['collisions at best ε (%)']:.0f} %**, with "
-    f"reward {strong['reward ε=0']:.2f} -> {strong['reward at best ε']:.2f}. "
+    f"DQN collides in **{strong['collisions % (ε=0)']:.0f} %** of the episodes; CARRL at "
+    f"ε = {strong['best ε (m)']:g} m in **{strong['collisions % (best ε)']:.0f} %**, with "
+    f"reward {strong['reward (ε=0)']:.2f} -> {strong['reward (best ε)']:.2f}. "
     + ("Quick mode uses few episodes per point: differences within the error bars are noise; "
        "the full mode narrows them." if mode != "full" else "")))
 
@@ -140,5 +140,5 @@ fig
 both = pd.concat([table, claims(summary_pgd)])
 attack_rows = both.loc[["fgst", "pgd"]]
 attack_rows = attack_rows[attack_rows.index.get_level_values(1).isin(pgd_magnitudes)]
-display(attack_rows[["collisions ε=0 (%)", "best ε (m)", "collisions at best ε (%)",
-                     "reward ε=0", "reward at best ε"]].round(3))
+display(attack_rows[["collisions % (ε=0)", "best ε (m)", "collisions % (best ε)",
+                     "reward (ε=0)", "reward (best ε)"]].round(3))

@@ -102,7 +102,7 @@ display(Markdown(
 scenario = cases[shown]
 display(pd.DataFrame(scenario, index=["RL agent", "other agent"],
                      columns=["start x (m)", "start y (m)", "goal x (m)", "goal y (m)",
-                              "speed (m/s)", "radius (m)"]))
+                              "speed (m/s)", "radius (m)"]).round(2))
 
 # %% [markdown]
 # ## Fig. 5: DQN vs CARRL under noise

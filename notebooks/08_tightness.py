@@ -70,7 +70,7 @@ pick = np.random.default_rng(seed).choice(len(t_idx), size=min(n_states, len(t_i
                                           replace=False)
 states = traj.observed_obs[t_idx[pick], e_idx[pick]]
 display(Markdown(f"{len(states)} states from {len(np.unique(e_idx[pick]))} episodes; "
-                 f"surface gaps {np.round(states[:, 10], 2).tolist()} m."))
+                 f"surface gaps {[round(float(g), 2) for g in states[:, 10]]} m."))
 
 # %%
 rows, timing = [], {"exact (MILP)": 0.0, "crown": 0.0, "fast-lin": 0.0, "ibp": 0.0}

@@ -14,7 +14,7 @@ import carrl
 import carrl.evaluate as ev
 from carrl.attacks import UniformNoise
 from carrl.defense import CARRLPolicy, eps_vector
-from carrl.envs import OTHER_POSITION, test_cases
+from carrl.envs import OTHER_POSITION, SENSED_POSITION, test_cases
 
 torch.set_num_threads(1)
 CA = "carrl/CollisionAvoidance-v0"
@@ -64,7 +64,7 @@ def test_sweep_matches_single_env_replay(tmp_path) -> None:
     net = ca_net(1)
     df = run(net, tmp_path, cache=False, eps_values=[0.0], seeds=(3,))
     cases = test_cases(6, 3)
-    noise = UniformNoise(0.3, OTHER_POSITION, seed=(3, 1))
+    noise = UniformNoise(0.3, SENSED_POSITION, seed=(3, 1))  # the sweep's default target
     results = {}
     # Step all six episodes in lockstep so the noise stream is consumed as in the sweep.
     envs = [gymnasium.make(CA, opponent="noncoop") for _ in range(6)]
@@ -105,7 +105,8 @@ def test_cache_hits_misses_and_refresh(tmp_path, monkeypatch) -> None:
     monkeypatch.setattr(ev, "_run_block", no_compute)
     pd.testing.assert_frame_equal(run(net, tmp_path), first)  # hit
     for changed in ({"eps_values": [0.0, 0.3]}, {"episodes_per_seed": 5},
-                    {"perturbations": {"uniform": [0.31]}}, {"method": "ibp"}, {"refresh": True}):
+                    {"perturbations": {"uniform": [0.31]}}, {"method": "ibp"}, {"perturbed": OTHER_POSITION},
+                    {"refresh": True}):
         with pytest.raises(AssertionError, match="recomputed"):
             run(net, tmp_path, **changed)
     other = ca_net()
@@ -173,6 +174,9 @@ def test_pgd_and_mixed_opponents(tmp_path) -> None:
         {"episodes_per_seed": 0},
         {"opponent": "kind"},
         {"method": "alpha-crown"},
+        {"perturbed": [11]},
+        {"perturbed": []},
+        {"perturbed": ["x"]},
     ],
 )
 def test_bad_input_raises_value_error(tmp_path, kwargs) -> None:

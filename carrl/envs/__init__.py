@@ -15,7 +15,15 @@ from .batched import (
     observed_position,
 )
 from .collision_avoidance import CollisionAvoidanceEnv
-from .dynamics import ACTIONS, DT, GOAL_TOLERANCE, OBS_NAMES, OTHER_POSITION, RL_SPEED
+from .dynamics import (
+    ACTIONS,
+    DT,
+    GOAL_TOLERANCE,
+    OBS_NAMES,
+    OTHER_POSITION,
+    RL_SPEED,
+    SENSED_POSITION,
+)
 from .opponents import (
     MIXED_CYCLE,
     OPPONENTS,
@@ -37,6 +45,7 @@ __all__ = [
     "OBS_NAMES",
     "OPPONENTS",
     "OTHER_POSITION",
+    "SENSED_POSITION",
     "Opponent",
     "RL_SPEED",
     "Trajectory",
