@@ -105,8 +105,8 @@ def test_cache_hits_misses_and_refresh(tmp_path, monkeypatch) -> None:
     monkeypatch.setattr(ev, "_run_block", no_compute)
     pd.testing.assert_frame_equal(run(net, tmp_path), first)  # hit
     for changed in ({"eps_values": [0.0, 0.3]}, {"episodes_per_seed": 5},
-                    {"perturbations": {"uniform": [0.31]}}, {"method": "ibp"}, {"perturbed": OTHER_POSITION},
-                    {"refresh": True}):
+                    {"perturbations": {"uniform": [0.31]}}, {"method": "ibp"},
+                    {"perturbed": OTHER_POSITION}, {"refresh": True}):
         with pytest.raises(AssertionError, match="recomputed"):
             run(net, tmp_path, **changed)
     other = ca_net()
