@@ -54,5 +54,9 @@ train: $(STAMP)
 	$(PY) -m carrl.train cartpole $(if $(STEPS),--steps $(STEPS)) --out $(TRAIN_OUT)
 	$(PY) -m carrl.train collision-avoidance $(if $(STEPS),--steps $(STEPS)) --out $(TRAIN_OUT)
 
+# Speed claims, each measured side by side in one run (see each script's docstring).
+bench: $(STAMP)
+	for script in benchmarks/bench_*.py; do echo "== $$script"; $(PY) $$script || exit 1; done
+
 clean:
 	rm -rf book/_build book/_generated build .pytest_cache .ruff_cache

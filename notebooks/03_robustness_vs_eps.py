@@ -27,8 +27,14 @@
 # -0.25 on collision, 0 on a timeout.
 #
 # Opponents: the paper's evaluation cycle (`mixed`: the other agent's policy cycles with the case
-# index over `carrl.envs.MIXED_CYCLE`, listed below). CARRL uses CROWN bounds with the L∞ ball
-# on the two position inputs.
+# index over `carrl.envs.MIXED_CYCLE`, listed below). CARRL uses CROWN bounds with the L∞ ball.
+#
+# What is perturbed: the other agent's position *as sensed*, `carrl.envs.SENSED_POSITION`: its
+# two ego-frame coordinates `p_par`, `p_orth` and the surface gap `dist_to_other` that the
+# observation computes from them; CARRL's ε covers the same three inputs. The paper perturbs
+# "the other agent's position"; perturbing only the two coordinates leaves the gap telling the
+# network the true distance. The last section measures that variant: the attack then barely
+# hurts the nominal DQN and CARRL has nothing to correct.
 
 # %% tags=["parameters"]
 mode = "quick"
@@ -142,3 +148,29 @@ attack_rows = both.loc[["fgst", "pgd"]]
 attack_rows = attack_rows[attack_rows.index.get_level_values(1).isin(pgd_magnitudes)]
 display(attack_rows[["collisions % (ε=0)", "best ε (m)", "collisions % (best ε)",
                      "reward (ε=0)", "reward (best ε)"]].round(3))
+
+# %% [markdown]
+# ## Why the gap is perturbed with the position
+#
+# The same sweep with only the two position coordinates perturbed (and ε on those two only),
+# at the strongest magnitudes of the grid. The observation's gap `dist_to_other` stays true, and
+# the trained network leans on it.
+
+# %%
+from carrl.envs import OTHER_POSITION
+
+strongest = {"fgst": [max(GRID["fgst"])], "uniform": [max(GRID["uniform"])]}
+variants = {
+    "position + gap (default)": summarize(df[df.magnitude.isin(sum(strongest.values(), []))
+                                             & df.perturbation.isin(list(strongest))]),
+    "position only": summarize(sweep(model_name, "carrl/CollisionAvoidance-v0", GRID["eps"],
+                                     strongest, perturbed=OTHER_POSITION, **common)),
+}
+rows = []
+for name, s in variants.items():
+    for (kind, magnitude), g in s.groupby(["perturbation", "magnitude"]):
+        g = g.set_index("eps").sort_index()
+        rows.append({"perturbed": name, "perturbation": kind, "magnitude (m)": magnitude,
+                     **{f"collisions % ε={e:g}": 100 * g.loc[e, "collided_mean"]
+                        for e in g.index}})
+display(pd.DataFrame(rows).set_index(["perturbed", "perturbation", "magnitude (m)"]).round(1))
