@@ -46,7 +46,7 @@ def single_steps_per_s(opponent: str, policy: str, seconds: float) -> float:
 
 def batched_steps_per_s(opponent: str, policy: str, n: int, seconds: float) -> float:
     rng = np.random.default_rng(0)
-    batch = BatchedCollisionAvoidance(test_cases(n, seed=0), opponent)
+    batch = BatchedCollisionAvoidance(test_cases(n, seed=0, opponent=opponent), opponent)
     steps, elapsed = 0, 0.0
     while elapsed < seconds:
         obs = batch.reset()

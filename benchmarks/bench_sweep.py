@@ -26,7 +26,7 @@ from torch import nn
 import carrl  # noqa: F401  (registers the env id)
 from carrl.attacks import FGST, PerturbedObservation
 from carrl.defense import CARRLPolicy, eps_vector
-from carrl.envs import OTHER_POSITION, test_cases
+from carrl.envs import SENSED_POSITION, test_cases
 from carrl.evaluate import CA_ENV, sweep
 
 GRID_EPISODES = 11 * 5 * 2 * 500
@@ -59,13 +59,13 @@ def batched(model: object, opponent: str, kind: str, mag: float, episodes: int):
 def plain_loop(model: object, opponent: str, episodes: int):
     """The paper's way: single env, wrapper, one predict per observation."""
     net = carrl.networks.q_network(model)
-    cases = test_cases(episodes, 0)
+    cases = test_cases(episodes, 0, opponent)
     decisions, rewards = 0, {}
     t0 = time.perf_counter()
     for eps in EPS:
-        policy = CARRLPolicy(net, eps_vector(eps, 11, OTHER_POSITION), method="crown")
+        policy = CARRLPolicy(net, eps_vector(eps, 11, SENSED_POSITION), method="crown")
         env = PerturbedObservation(gymnasium.make(CA_ENV, opponent=opponent),
-                                   FGST(net, FGST_MAG, OTHER_POSITION))
+                                   FGST(net, FGST_MAG, SENSED_POSITION))
         for j in range(episodes):
             obs, _ = env.reset(options={"agents": cases[j]})
             total, done = 0.0, False
@@ -94,7 +94,7 @@ def attack_strength(model: object) -> None:
           "changed / turned into the worst action, and ms per 1000 states")
     for eps_adv in (0.1, 0.2, 0.3):
         line = f"  eps_adv {eps_adv}:"
-        for attack in (FGST(net, eps_adv, OTHER_POSITION), PGD(net, eps_adv, OTHER_POSITION)):
+        for attack in (FGST(net, eps_adv, SENSED_POSITION), PGD(net, eps_adv, SENSED_POSITION)):
             t0 = time.perf_counter()
             adv = attack(states)
             ms = (time.perf_counter() - t0) / len(states) * 1e6

@@ -40,6 +40,7 @@ from carrl.networks import linear_relu_layers, q_network
 __all__ = [
     "COLUMNS",
     "ENV_IDS",
+    "FIG3_GRID",
     "Trajectories",
     "best_eps",
     "cache_path",
@@ -58,6 +59,19 @@ COLUMNS = (
     "collided", "reached_goal", "timed_out", "steps", "certified_rate",
 )
 METRICS = ("reward", "collided", "reached_goal", "timed_out", "steps", "certified_rate")
+FIG3_GRID: dict[str, dict[str, Any]] = {
+    "smoke": {"eps": [0.0, 0.1], "fgst": [0.23], "uniform": [0.55], "seeds": (0,),
+              "episodes": 4},
+    "quick": {"eps": [0.0, 0.025, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3],
+              "fgst": [0.0, 0.1, 0.17, 0.23, 0.3], "uniform": [0.1, 0.28, 0.4, 0.55],
+              "seeds": (0, 1), "episodes": 50},
+    "full": {"eps": [0.0, 0.025, 0.05, 0.075, 0.1, 0.125, 0.15, 0.2, 0.25, 0.3, 0.4],
+             "fgst": [0.0, 0.05, 0.1, 0.17, 0.23, 0.3], "uniform": [0.1, 0.28, 0.4, 0.55],
+             "seeds": (0, 1, 2, 3, 4), "episodes": 100},
+}
+"""The paper's Fig. 3/4 grid per notebook mode: eps values, FGST and noise magnitudes (m), seeds
+and episodes per seed. ``full`` is the paper's protocol: 11 eps x 10 magnitudes x 5 x 100
+= 55,000 episodes."""
 SWEEP_FORMAT = 2  # bump when the meaning of cached rows changes
 DEFAULT_CACHE = Path(__file__).resolve().parents[1] / ".cache" / "carrl" / "sweeps"
 
@@ -572,12 +586,16 @@ class Trajectories:
     timed_out: np.ndarray
     steps: np.ndarray
 
-    def episodes(self) -> list[Any]:
-        """One ``carrl.envs.Trajectory`` per episode, for ``carrl.plots.trajectories``."""
+    def episodes(self, indices: Sequence[int] | None = None) -> list[Any]:
+        """One ``carrl.envs.Trajectory`` per episode (all, or ``indices``), for the plots."""
         from carrl.envs import Trajectory
 
+        n = len(self.cases)
+        picked = range(n) if indices is None else [int(i) for i in indices]
         out = []
-        for i in range(len(self.cases)):
+        for i in picked:
+            if not 0 <= i < n:
+                raise ValueError(f"episode index {i} out of range [0, {n})")
             t = int(self.steps[i])
             observed = np.full((t + 1, 2), np.nan)
             observed[:t] = self.observed_other[:t, i]

@@ -12,7 +12,7 @@ import os
 import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -33,7 +33,6 @@ __all__ = [
     "metric_vs_eps",
     "q_bounds_per_action",
     "robustness_vs_eps",
-    "rollout_episodes",
     "runtime_bars",
     "save_figure",
     "training_curves",
@@ -483,37 +482,3 @@ def bound_tightness(gaps: pd.DataFrame) -> Figure:
         for ax in (ax_gap, ax_ratio):
             ax.set_xlabel("robustness eps (m)")
     return fig
-
-
-def rollout_episodes(trajectories: Any, indices: Sequence[int] | None = None) -> list[Trajectory]:
-    """Cut episodes out of a ``carrl.evaluate.rollout`` result as ``Trajectory`` objects.
-
-    Why: ``trajectories(...)`` above draws ``carrl.envs.Trajectory`` records; the rollout keeps
-    N lockstep episodes. ``observed`` is the other agent's perceived position before each
-    decision (NaN after the last one).
-    """
-    from carrl.envs.batched import Trajectory
-
-    n = len(trajectories.cases)
-    picked = range(n) if indices is None else indices
-    episodes = []
-    for i in picked:
-        if not 0 <= int(i) < n:
-            raise ValueError(f"episode index {i} out of range [0, {n})")
-        steps = int(trajectories.steps[i])
-        observed = np.full((steps + 1, 2), np.nan)
-        observed[:steps] = trajectories.observed_other[:steps, i]
-        if trajectories.collided[i]:
-            outcome = "collision"
-        elif trajectories.reached_goal[i]:
-            outcome = "goal"
-        elif trajectories.timed_out[i]:
-            outcome = "timeout"
-        else:
-            outcome = "running"
-        case = np.asarray(trajectories.cases[i])
-        episodes.append(Trajectory(positions=trajectories.positions[: steps + 1, i],
-                                   radii=case[:, 5], goals=case[:, 2:4],
-                                   opponent=trajectories.opponents[i], outcome=outcome,
-                                   observed=observed))
-    return episodes

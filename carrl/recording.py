@@ -32,7 +32,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from carrl.envs.dynamics import OTHER_POSITION, ego_frame
-from carrl.plots import AGENT_COLORS, rollout_episodes
+from carrl.plots import AGENT_COLORS
 
 __all__ = ["record_episode", "record_rollout"]
 
@@ -213,7 +213,7 @@ def record_rollout(
     ``eps`` is the robustness radius the rolled-out policy used (for the box); ``bounds=False``
     omits the lower bounds (for a nominal DQN, whose "bounds" are its Q-values).
     """
-    (episode,) = rollout_episodes(trajectories, [index])
+    (episode,) = trajectories.episodes([index])
     i, steps = int(index), len(episode.positions) - 1
     return record_episode(
         path,

@@ -50,7 +50,7 @@ from carrl.defense import eps_vector
 from carrl.envs import ACTIONS, OBS_NAMES, OTHER_POSITION, test_cases
 from carrl.evaluate import rollout
 from carrl.networks import q_network
-from carrl.plots import draw_trajectory, q_bounds_per_action, rollout_episodes, save_figure
+from carrl.plots import draw_trajectory, q_bounds_per_action, save_figure
 from carrl.train import load_model
 
 if mode not in ("smoke", "quick", "full"):
@@ -96,7 +96,7 @@ display(Markdown(f"Test case {episode} (seed {seed}), decision {step}: the other
 # in the agent's ego frame: one side along the direction to its goal).
 
 # %%
-(whole,) = rollout_episodes(traj, [episode])
+(whole,) = traj.episodes([episode])
 so_far = replace(whole, positions=whole.positions[: step + 1],
                  observed=whole.observed[: step + 1], outcome="running")
 agent_pos, goal = traj.positions[step, episode, 0], cases[episode, 0, 2:4]

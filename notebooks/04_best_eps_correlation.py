@@ -35,23 +35,14 @@ import numpy as np
 import torch
 from IPython.display import Markdown, display
 
-from carrl.evaluate import best_eps, sweep
+from carrl.evaluate import FIG3_GRID, best_eps, sweep
 from carrl.plots import best_eps_vs_magnitude, save_figure
 
 if mode not in ("smoke", "quick", "full"):
     raise ValueError(f"unknown mode {mode!r}")
 torch.set_num_threads(1)
-# The same grid as the Fig. 3 page (03_robustness_vs_eps): keep the two in step.
-GRID = {
-    "smoke": {"eps": [0.0, 0.1], "fgst": [0.23], "uniform": [0.55], "seeds": (0,),
-              "episodes": 4},
-    "quick": {"eps": [0.0, 0.025, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3],
-              "fgst": [0.0, 0.1, 0.17, 0.23, 0.3], "uniform": [0.1, 0.28, 0.4, 0.55],
-              "seeds": (0, 1), "episodes": 50},
-    "full": {"eps": [0.0, 0.025, 0.05, 0.075, 0.1, 0.125, 0.15, 0.2, 0.25, 0.3, 0.4],
-             "fgst": [0.0, 0.05, 0.1, 0.17, 0.23, 0.3], "uniform": [0.1, 0.28, 0.4, 0.55],
-             "seeds": (0, 1, 2, 3, 4), "episodes": 100},
-}[mode]
+# The grid of the Fig. 3 and Fig. 4 pages (one definition: 04 hits 03's sweep cache).
+GRID = FIG3_GRID[mode]
 df = sweep(model_name, "carrl/CollisionAvoidance-v0", GRID["eps"],
            {"fgst": GRID["fgst"], "uniform": GRID["uniform"]}, seeds=GRID["seeds"],
            episodes_per_seed=GRID["episodes"], opponent=opponent, method="crown", progress=False)

@@ -47,7 +47,7 @@ from carrl.attacks import UniformNoise
 from carrl.defense import CARRLPolicy, eps_vector
 from carrl.envs import OBS_NAMES, OTHER_POSITION, test_cases
 from carrl.evaluate import rollout
-from carrl.plots import rollout_episodes, save_figure, trajectories
+from carrl.plots import save_figure, trajectories
 from carrl.recording import record_rollout
 from carrl.train import load_model
 
@@ -111,7 +111,7 @@ display(pd.DataFrame(scenario, index=["RL agent", "other agent"],
 # *saw* the other agent at each step.
 
 # %%
-episodes5 = rollout_episodes(dqn_runs, [shown]) + rollout_episodes(carrl_runs, [shown])
+episodes5 = dqn_runs.episodes([shown]) + carrl_runs.episodes([shown])
 fig = trajectories(episodes5, titles=[f"(a) DQN, noise ±{sigma} m",
                                       f"(b) CARRL eps = {eps_fig5} m, noise ±{sigma} m"],
                    ncols=2, panel_size=4.5)
@@ -128,7 +128,7 @@ fig
 eps6 = np.stack([eps_vector(e, len(OBS_NAMES), OTHER_POSITION) for e in eps_fig6])
 carrl6 = CARRLPolicy(model, eps6)  # one radius per row: all six episodes in one batch
 runs6 = rollout(carrl6, np.repeat(scenario[None], len(eps_fig6), axis=0), "noncoop", seed=seed)
-episodes6 = [replace(e, observed=None) for e in rollout_episodes(runs6)]
+episodes6 = [replace(e, observed=None) for e in runs6.episodes()]
 # Frame: the two agents' starts and goals with 1.5 m around them; a run-away path leaves it.
 corners = scenario[:, [0, 1, 2, 3]].reshape(-1, 2)
 (x0, y0), (x1, y1) = corners.min(axis=0) - 1.5, corners.max(axis=0) + 1.5

@@ -57,7 +57,8 @@ net = q_network(load_model(model_name)).eval()
 prepared = prepare(net)
 eps_vec = eps_vector(eps, len(OBS_NAMES), OTHER_POSITION)
 policy = CARRLPolicy(net, eps_vec, method="crown")
-observations = BatchedCollisionAvoidance(test_cases(1024, seed=0), "mixed").reset()
+cases = test_cases(1024, seed=0, opponent="mixed")
+observations = BatchedCollisionAvoidance(cases, "mixed").reset()
 
 
 def single_action_net(action: int) -> torch.nn.Sequential:

@@ -64,7 +64,7 @@ prepared = prepare(net)
 # decisions taken within 2 m (surface gap) of the other agent, where the bounds matter.
 
 # %%
-traj = rollout(model, test_cases(20, seed=seed), "mixed", seed=seed)
+traj = rollout(model, test_cases(20, seed=seed, opponent="mixed"), "mixed", seed=seed)
 t_idx, e_idx = np.nonzero(traj.active & (traj.true_obs[..., 10] < 2.0))
 pick = np.random.default_rng(seed).choice(len(t_idx), size=min(n_states, len(t_idx)),
                                           replace=False)

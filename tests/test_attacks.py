@@ -9,6 +9,7 @@ import torch
 from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from nets import random_net  # tests/nets.py
 from torch import nn
 
 from carrl.attacks import (
@@ -22,14 +23,6 @@ from carrl.attacks import (
 )
 
 torch.set_num_threads(1)
-
-
-def random_net(seed: int, n: int = 6, hidden: int = 16, actions: int = 5) -> nn.Sequential:
-    torch.manual_seed(seed)
-    return nn.Sequential(
-        nn.Linear(n, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-        nn.Linear(hidden, actions),
-    )
 
 
 def known_net() -> nn.Sequential:

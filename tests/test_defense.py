@@ -6,6 +6,7 @@ import gymnasium
 import numpy as np
 import pytest
 import torch
+from nets import random_net  # tests/nets.py
 from stable_baselines3 import DQN
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
@@ -15,14 +16,6 @@ from carrl.bounds import q_bounds
 from carrl.defense import CARRLPolicy, certified_actions, eps_vector
 
 torch.set_num_threads(1)
-
-
-def random_net(seed: int, n: int = 6, hidden: int = 16, actions: int = 5) -> nn.Sequential:
-    torch.manual_seed(seed)
-    return nn.Sequential(
-        nn.Linear(n, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-        nn.Linear(hidden, actions),
-    )
 
 
 def go_or_wait_net() -> nn.Sequential:
