@@ -157,11 +157,12 @@ variants = {
     "position only": summarize(sweep(model_name, "carrl/CollisionAvoidance-v0", GRID["eps"],
                                      strongest, perturbed=OTHER_POSITION, **common)),
 }
-rows = []
-for name, s in variants.items():
-    for (kind, magnitude), g in s.groupby(["perturbation", "magnitude"]):
-        g = g.set_index("eps").sort_index()
-        rows.append({"perturbed": name, "perturbation": kind, "magnitude (m)": magnitude,
-                     **{f"collisions % ε={e:g}": 100 * g.loc[e, "collided_mean"]
-                        for e in g.index}})
-display(pd.DataFrame(rows).set_index(["perturbed", "perturbation", "magnitude (m)"]).round(1))
+rows = [
+    {"perturbed": name, "perturbation": f"{kind} {magnitude:g} m", "ε (m)": eps,
+     "collisions %": 100 * collided}
+    for name, summary_v in variants.items()
+    for kind, magnitude, eps, collided in summary_v[
+        ["perturbation", "magnitude", "eps", "collided_mean"]].itertuples(index=False)
+]
+display(pd.DataFrame(rows).pivot_table(index="ε (m)", columns=["perturbed", "perturbation"],
+                                       values="collisions %").round(1))

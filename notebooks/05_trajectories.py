@@ -45,7 +45,7 @@ from IPython.display import Markdown, display
 
 from carrl.attacks import UniformNoise
 from carrl.defense import CARRLPolicy, eps_vector
-from carrl.envs import OBS_NAMES, OTHER_POSITION, test_cases
+from carrl.envs import OBS_NAMES, SENSED_POSITION, test_cases
 from carrl.evaluate import rollout
 from carrl.plots import save_figure, trajectories
 from carrl.recording import record_rollout
@@ -72,8 +72,8 @@ n_cases = {"smoke": 8, "quick": 300, "full": 1000}[mode]
 # %%
 cases = test_cases(n_cases, seed=seed)
 cases[:, :, 5] = 0.5  # both radii 0.5 m, as in the paper's Fig. 5
-eps5 = eps_vector(eps_fig5, len(OBS_NAMES), OTHER_POSITION)
-noise = UniformNoise(sigma, OTHER_POSITION, seed=seed)
+eps5 = eps_vector(eps_fig5, len(OBS_NAMES), SENSED_POSITION)
+noise = UniformNoise(sigma, SENSED_POSITION, seed=seed)
 clean_runs = rollout(model, cases, "noncoop", seed=seed)
 dqn_runs = rollout(model, cases, "noncoop", noise, seed=seed)
 carrl_runs = rollout(CARRLPolicy(model, eps5), cases, "noncoop", noise, seed=seed)
@@ -125,7 +125,7 @@ fig
 # uncertainty the agent assumes, not for any actual error.
 
 # %%
-eps6 = np.stack([eps_vector(e, len(OBS_NAMES), OTHER_POSITION) for e in eps_fig6])
+eps6 = np.stack([eps_vector(e, len(OBS_NAMES), SENSED_POSITION) for e in eps_fig6])
 carrl6 = CARRLPolicy(model, eps6)  # one radius per row: all six episodes in one batch
 runs6 = rollout(carrl6, np.repeat(scenario[None], len(eps_fig6), axis=0), "noncoop", seed=seed)
 episodes6 = [replace(e, observed=None) for e in runs6.episodes()]
