@@ -119,6 +119,8 @@ class CARRLPolicy:
         s = torch.as_tensor(np.asarray(obs), dtype=self._param.dtype)
         if s.ndim != 2 or s.shape[1] != self.n_inputs:
             raise ValueError(f"obs must have shape (B, {self.n_inputs}), got {tuple(s.shape)}")
+        if not torch.isfinite(s).all():
+            raise ValueError("obs contains NaN or inf")  # the nominal path would argmax garbage
         e = self.eps if eps is None else self._check_eps(eps)
         e = np.array(np.broadcast_to(e, s.shape))
         robust = (e > 0).any(axis=1)

@@ -147,3 +147,12 @@ def test_bad_observations_raise() -> None:
         policy.predict(np.full((2, 6), np.nan, dtype=np.float32))
     with pytest.raises(TypeError):
         CARRLPolicy(nn.Sequential(nn.Linear(3, 3), nn.Tanh(), nn.Linear(3, 2)))
+
+
+@pytest.mark.parametrize("eps", [0.0, 0.1])
+def test_nan_observation_raises_on_nominal_and_certified_paths(eps) -> None:
+    policy = CARRLPolicy(random_net(0), eps)
+    obs = np.zeros((2, 6), dtype=np.float32)
+    obs[1, 3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        policy.predict(obs)
