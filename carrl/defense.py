@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from carrl.networks import linear_relu_layers, q_network
+from carrl.networks import q_network
 
 __all__ = ["CARRLPolicy", "Decision", "eps_vector", "certified_actions"]
 
@@ -82,9 +82,9 @@ class CARRLPolicy:
         from carrl.bounds import prepare  # imported here: bounds may be replaced by a stand-in
 
         self.net = q_network(net_or_model)
-        layers = linear_relu_layers(self.net)
-        self.n_inputs = int(layers[0][0].shape[1])
-        self.n_actions = int(layers[-1][0].shape[0])
+        self._prepared = prepare(self.net)  # the (W, b) layers, extracted once
+        self.n_inputs = int(self._prepared.n_inputs)
+        self.n_actions = int(self._prepared.n_outputs)
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
         if p not in (1, 2, float("inf")):
@@ -92,7 +92,6 @@ class CARRLPolicy:
         self.p = float(p)
         self.method = method
         self.eps = self._check_eps(eps)
-        self._prepared = prepare(self.net)
         self._param = next(self.net.parameters())
         self.certified: np.ndarray | None = None
         self.last_bounds: Any = None

@@ -303,14 +303,11 @@ def _make_batch(env_id: str, seeds: Sequence[int], episodes: int, opponent: str,
     if env_id == CARTPOLE_ENV:
         init = np.concatenate([_cartpole_init(s, episodes) for s in seeds])
         return _CartPoleBatch(np.tile(init, (repeats, 1))), ["none"] * (len(init) * repeats)
-    from carrl.envs import MIXED_CYCLE, BatchedCollisionAvoidance, test_cases
+    from carrl.envs import BatchedCollisionAvoidance, test_cases
+    from carrl.envs.opponents import opponents_for_cases
 
     cases = np.concatenate([test_cases(episodes, s, opponent) for s in seeds])
-    if opponent == "mixed":
-        per_seed = [MIXED_CYCLE[i % len(MIXED_CYCLE)] for i in range(episodes)]
-    else:
-        per_seed = [opponent] * episodes
-    opponents = per_seed * len(seeds) * repeats
+    opponents = opponents_for_cases(opponent, range(episodes)) * len(seeds) * repeats
     env = BatchedCollisionAvoidance(np.tile(cases, (repeats, 1, 1)), opponents,
                                     time_ratio=time_ratio)
     return env, opponents

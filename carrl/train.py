@@ -303,11 +303,10 @@ def selection_score(model: DQN, config: TrainConfig, episodes: int) -> float:
     if config.env == "cartpole":
         return evaluate_greedy(model, config, seeds=(SELECTION_SEED,), episodes=episodes)
     if config.env == "collision-avoidance":
-        from carrl.envs import MIXED_CYCLE, BatchedCollisionAvoidance, test_cases
+        from carrl.envs import BatchedCollisionAvoidance, test_cases
 
-        cases = test_cases(episodes, seed=SELECTION_SEED)
-        opponents = [MIXED_CYCLE[i % len(MIXED_CYCLE)] for i in range(episodes)]
-        env = BatchedCollisionAvoidance(cases, opponents)
+        cases = test_cases(episodes, seed=SELECTION_SEED, opponent="mixed")
+        env = BatchedCollisionAvoidance(cases, "mixed")
         obs = env.reset()
         goal = np.zeros(episodes, dtype=bool)
         collided = np.zeros(episodes, dtype=bool)

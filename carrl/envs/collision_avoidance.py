@@ -15,7 +15,7 @@ import numpy as np
 
 from . import dynamics as dyn
 from .batched import BatchedCollisionAvoidance, Trajectory, observation_space, observed_position
-from .opponents import MIXED_CYCLE, check_opponent
+from .opponents import check_opponent, opponents_for_cases
 from .test_cases import draw_case
 
 __all__ = ["CollisionAvoidanceEnv"]
@@ -104,9 +104,7 @@ class CollisionAvoidanceEnv(gym.Env):
                     f"got shape {case.shape}"
                 )
             dyn.validate_cases(case)
-        name = check_opponent(options.get("opponent", self.opponent))
-        if name == "mixed":
-            name = MIXED_CYCLE[(self.case_index + 1) % len(MIXED_CYCLE)]
+        name = opponents_for_cases(options.get("opponent", self.opponent), [self.case_index + 1])[0]
         if "agents" not in options:
             case = draw_case(self._case_rng, name)[0]  # static opponents get static cases
         self.case_index += 1  # only once the options are known to be valid
