@@ -1,0 +1,145 @@
+"""The input set of a certified bound: an L_p ball with a per-dimension radius (paper eq. 9).
+
+``Ball(center, eps, p)`` is ``{s : ||(s - center) / eps||_p <= 1}`` where only the dimensions with
+``eps > 0`` move (a zero radius pins its dimension). The paper's contribution (ii) is exactly this
+per-dimension ``eps``: inputs of different scales (metres, radians, m/s) get radii of their own.
+Like auto_LiRPA's ``PerturbationLpNorm``, the ball is a small value validated once, when it is
+built, and handed down the call: bound techniques (``carrl.bounds``), the exact MILP
+(``carrl.exact``) and the CARRL policy take a ``Ball`` and never re-check it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from numbers import Real
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = ["Ball", "DUAL_NORM", "check_p"]
+
+DUAL_NORM = {1.0: math.inf, 2.0: 2.0, math.inf: 1.0}
+"""``p -> q`` with ``1/p + 1/q = 1``: the norm of the closed form ``-||eps o A||_q`` (eq. 9)."""
+
+
+def check_p(p: Any) -> float:
+    """``p`` as a float in {1, 2, inf}; ``ValueError`` otherwise (``TypeError`` for non-numbers)."""
+    if isinstance(p, bool) or not isinstance(p, Real):
+        raise TypeError(f"p must be 1, 2 or inf, got {p!r} ({type(p).__name__})")
+    if float(p) not in DUAL_NORM:
+        raise ValueError(f"p must be 1, 2 or inf, got {p!r}")
+    return float(p)
+
+
+def _as_array(name: str, value: Any) -> np.ndarray:
+    """A float64 array from a number, sequence, numpy array or tensor; TypeError for the rest."""
+    if isinstance(value, torch.Tensor):
+        value = value.detach().cpu().numpy()
+    if isinstance(value, bool | str | bytes) or value is None:
+        raise TypeError(f"{name} must be a number or an array of numbers, got {value!r}")
+    arr = np.asarray(value)
+    if arr.dtype == bool or arr.dtype.kind not in "iuf":
+        raise TypeError(f"{name} must contain real numbers, got dtype {arr.dtype}")
+    return arr.astype(np.float64, copy=False)
+
+
+@dataclass(frozen=True, eq=False)
+class Ball:
+    """``{s : ||(s - center) / eps||_p <= 1}``, for one observation or a batch.
+
+    ``center``: ``(n,)`` or ``(B, n)``. ``eps``: a scalar (every dimension), ``(n,)`` (one radius
+    per dimension, shared by the batch) or ``(B, n)`` (one per row: sweeps bound many ``eps`` in
+    one batch). ``p``: 1, 2 or ``math.inf``. After construction ``center`` is ``(B, n)`` and
+    ``eps`` ``(1, n)`` or ``(B, n)``, both float64 and read-only; ``single`` remembers a 1-D
+    center. Raises ``TypeError`` for non-numeric input, ``ValueError`` for a wrong shape, NaN or
+    infinite entries, or a negative radius: nothing is clipped or repaired.
+    """
+
+    center: np.ndarray
+    eps: np.ndarray
+    p: float = math.inf
+    single: bool = False
+
+    def __init__(self, center: Any, eps: Any, p: float = math.inf) -> None:
+        x = _as_array("center", center)
+        single = x.ndim == 1
+        if single:
+            x = x[None, :]
+        if x.ndim != 2 or x.shape[1] == 0 or x.shape[0] == 0:
+            raise ValueError(f"center must have shape (n,) or (B, n), got {np.shape(center)}")
+        if not np.isfinite(x).all():
+            raise ValueError("center (the observation) contains NaN or inf")
+        batch, n = x.shape
+        e = _as_array("eps", eps)
+        if e.ndim == 0:
+            e = np.full((1, n), float(e))
+        elif e.ndim == 1 and e.shape[0] == n:
+            e = e[None, :]
+        elif not (e.ndim == 2 and e.shape[1] == n and e.shape[0] in (1, batch)):
+            raise ValueError(
+                f"eps must be a scalar or have shape (n,) = ({n},) or (B, n) = ({batch}, {n}), "
+                f"got {e.shape}"
+            )
+        if not np.isfinite(e).all():
+            raise ValueError("eps contains NaN or inf")
+        if (e < 0).any():
+            raise ValueError(f"eps must be >= 0 everywhere, got a minimum of {e.min():g}")
+        x = np.array(x, dtype=np.float64)  # own copies: the caller may reuse its buffers
+        e = np.array(e, dtype=np.float64)
+        x.flags.writeable = False
+        e.flags.writeable = False
+        object.__setattr__(self, "center", x)
+        object.__setattr__(self, "eps", e)
+        object.__setattr__(self, "p", check_p(p))
+        object.__setattr__(self, "single", single)
+
+    @property
+    def q(self) -> float:
+        """The dual norm's exponent, ``1/p + 1/q = 1``."""
+        return DUAL_NORM[self.p]
+
+    @property
+    def batch(self) -> int:
+        """Number of balls (rows of ``center``)."""
+        return int(self.center.shape[0])
+
+    @property
+    def n(self) -> int:
+        """Input dimension."""
+        return int(self.center.shape[1])
+
+    @property
+    def moving(self) -> np.ndarray:
+        """Bool ``(n,)``: the dimensions some row lets move (``eps > 0``)."""
+        return (self.eps > 0).any(axis=0)
+
+    def contains(self, points: Any, rtol: float = 1e-6, atol: float = 1e-7) -> np.ndarray:
+        """Bool ``(B,)``: whether each row of ``points`` lies in its ball (float slack allowed).
+
+        A pinned dimension (``eps = 0``) must match the center within ``atol``.
+        """
+        s = _as_array("points", points).reshape(self.center.shape)
+        d = np.abs(s - self.center)
+        eps = np.broadcast_to(self.eps, d.shape)
+        pinned = eps == 0
+        if (d[pinned] > atol).any():
+            bad = np.zeros(d.shape, dtype=bool)
+            bad[pinned] = d[pinned] > atol
+            ok_pinned = ~bad.any(axis=1)
+        else:
+            ok_pinned = np.ones(len(d), dtype=bool)
+        scaled = np.where(pinned, 0.0, d / np.where(pinned, 1.0, eps))
+        if self.p == math.inf:
+            norm = scaled.max(axis=1)
+        elif self.p == 1.0:
+            norm = scaled.sum(axis=1)
+        else:
+            norm = np.sqrt((scaled * scaled).sum(axis=1))
+        return ok_pinned & (norm <= 1.0 + rtol + atol)
+
+    def __repr__(self) -> str:
+        eps = self.eps[0] if self.eps.shape[0] == 1 else self.eps
+        shown = np.round(eps, 6).tolist()
+        return f"Ball(batch={self.batch}, n={self.n}, p={self.p:g}, eps={shown})"

@@ -1,0 +1,157 @@
+"""File I/O in one place: atomic writes, digests, the per-user cache folder, quiet solvers.
+
+- Every result file is written to a temporary file in its folder and renamed over the target,
+  so a reader never sees half a file and an interrupted run leaves the old file intact.
+- Digests (sha256) key caches by the code and data that made a result: ``source_digest`` covers
+  every Python file of the package, ``sha256_file`` one data file.
+- Caches and run outputs live in a per-user cache folder (``platformdirs``), or
+  ``$CARRL_CACHE_DIR``: never inside the installed package.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import sys
+import tempfile
+from collections.abc import Callable, Iterator
+from functools import cache
+from pathlib import Path
+
+import platformdirs
+
+__all__ = [
+    "PACKAGE_ROOT",
+    "atomic_write",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "cache_dir",
+    "ensure_writable",
+    "sha256_bytes",
+    "sha256_file",
+    "silenced_output",
+    "source_digest",
+]
+
+PACKAGE_ROOT = Path(__file__).resolve().parent
+"""The installed ``carrl`` package folder (source files and package data)."""
+
+
+def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], None]) -> Path:
+    """Call ``write(tmp)`` to fill a temporary file beside ``path``, then rename it to ``path``.
+
+    The folder is created if needed. On any error the temporary file is removed and ``path`` is
+    left as it was. The file gets mode 0644 (``mkstemp`` creates 0600). Returns ``path``.
+    """
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        write(tmp)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, target)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return target
+
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically."""
+    return atomic_write(path, lambda tmp: tmp.write_bytes(data))
+
+
+def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
+    """Write ``text`` (UTF-8, newlines as given) to ``path`` atomically."""
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def sha256_bytes(data: bytes) -> str:
+    """Hex sha256 of ``data``."""
+    return hashlib.sha256(data).hexdigest()
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    """Hex sha256 of a file's contents (read in 1 MiB chunks)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+@cache
+def source_digest() -> str:
+    """sha256 over every ``.py`` file of the package (relative path and contents, sorted).
+
+    Part of every cache key: a result computed by other code is never returned as current.
+    Computed once per process.
+    """
+    h = hashlib.sha256()
+    for file in sorted(PACKAGE_ROOT.rglob("*.py")):
+        if "__pycache__" in file.parts:
+            continue
+        h.update(file.relative_to(PACKAGE_ROOT).as_posix().encode())
+        h.update(b"\0")
+        h.update(file.read_bytes())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+def cache_dir(*parts: str) -> Path:
+    """The per-user cache folder (``$CARRL_CACHE_DIR`` if set), with ``parts`` appended.
+
+    Not created here: writers create what they write (``ensure_writable`` checks up front).
+    """
+    root = os.environ.get("CARRL_CACHE_DIR")
+    base = Path(root).expanduser() if root else Path(platformdirs.user_cache_dir("carrl"))
+    return base.joinpath(*parts)
+
+
+def ensure_writable(folder: str | os.PathLike[str]) -> Path:
+    """Create ``folder`` if needed and prove it writable, before any long computation.
+
+    Raises ``PermissionError`` (or ``OSError``) naming the folder, so a run fails in its first
+    second instead of after an hour of results that cannot be saved.
+    """
+    path = Path(folder)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=path, prefix=".write-probe-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as error:
+        raise PermissionError(
+            f"cannot write to {path} ({error.strerror or error}); set CARRL_CACHE_DIR to a "
+            "writable folder"
+        ) from error
+    return path
+
+
+@contextlib.contextmanager
+def silenced_output() -> Iterator[None]:
+    """Send file descriptors 1 and 2 to /dev/null inside the block.
+
+    For C libraries that print straight to the descriptors (HiGHS prints its banner there),
+    which ``contextlib.redirect_stdout`` cannot catch. Python-level buffers are flushed first.
+    """
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    saved = []
+    try:
+        with open(os.devnull, "w") as null:
+            for fd in (1, 2):
+                try:
+                    saved.append((fd, os.dup(fd)))
+                    os.dup2(null.fileno(), fd)
+                except OSError:  # no such descriptor (embedded interpreters): nothing to hide
+                    pass
+            yield
+    finally:
+        for fd, copy in saved:
+            os.dup2(copy, fd)
+            os.close(copy)
