@@ -1,19 +1,26 @@
-"""Observation perturbations: uniform noise and the paper's targeted gradient attacks.
+"""Sensor errors: uniform noise and the paper's targeted gradient attacks, through a ``Sensor``.
 
-Every perturbation maps a batch of *true* observations ``(B, n)`` to what the agent *observes*,
-changing only the dimensions in its ``mask`` (for collision avoidance ``carrl.envs.OTHER_POSITION``,
-the other agent's position; for CartPole all four). The environment keeps the true state; the
-wrappers at the bottom hand the agent the perturbed observation and keep both in ``info``.
+Every perturbation produces a sensor error ``delta`` (the sensor's units, e.g. metres of the other
+agent's position) and hands the agent ``sensor.observe(true_obs, delta)``: only what the sensor
+measures moves, and what the observation derives from it follows (``carrl.sensing``). The
+environment keeps the true state.
 
-- ``UniformNoise``: ``s + U[-sigma, sigma]`` on the masked dimensions, from a seeded generator.
+- ``UniformNoise``: ``delta ~ sigma * U[-1, 1]^k``, one random stream per episode key
+  ``(seed, episode)``, drawn step by step: an episode gets the same noise whichever batch,
+  process or ``eps`` it runs with (common random numbers), and ``sigma`` only scales it.
 - ``FGST``: the paper's targeted fast gradient sign attack on the *nominal* network,
-  ``s_adv = s0 - eps_adv * sign(grad_s CE(Q(s0, .), argmin_a Q(s0, a)))``.
-- ``PGD``: FGST iterated with projection onto the ``eps_adv`` box (stronger; the peers use it).
+  ``delta = -eps_adv * sign(d/d delta CE(Q(observe(s0, delta)), argmin_a Q(s0, a)))`` at
+  ``delta = 0``: the gradient runs through the sensor model, so the attack accounts for the gap
+  moving with the position.
+- ``PGD``: FGST iterated, projected onto the ``eps_adv`` box of ``delta`` (stronger; the peers
+  use it), keeping the best iterate.
+
+``PerturbedObservation`` is the gymnasium wrapper; batched evaluation goes through
+``carrl.episodes.run_episodes``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import Any
 
 import gymnasium
@@ -22,297 +29,311 @@ import torch
 from torch import nn
 
 from carrl.networks import q_network
+from carrl.sensing import Sensor
 
 __all__ = [
-    "Perturbation",
-    "NoPerturbation",
-    "UniformNoise",
     "FGST",
-    "PGD",
-    "make_perturbation",
     "PERTURBATIONS",
+    "PGD",
+    "NoPerturbation",
+    "Perturbation",
     "PerturbedObservation",
-    "PerturbedBatch",
+    "UniformNoise",
+    "make_perturbation",
 ]
 
-#: Perturbation kinds understood by ``make_perturbation`` (and ``carrl.evaluate.sweep``).
 PERTURBATIONS = ("none", "uniform", "fgst", "pgd")
-
-ArrayLike = np.ndarray | torch.Tensor
-
-
-def _mask_indices(mask: Any, n: int | None = None) -> np.ndarray | None:
-    """Normalise a mask (indices, bool array, or None = all dims) to sorted unique indices."""
-    if mask is None:
-        return None
-    arr = np.asarray(mask)
-    if arr.dtype == bool:
-        if n is not None and arr.shape != (n,):
-            raise ValueError(f"boolean mask has shape {arr.shape}, observations have {n} dims")
-        arr = np.flatnonzero(arr)
-    if arr.ndim != 1 or arr.size == 0:
-        raise ValueError(f"mask must be a non-empty 1-D list of indices, got {mask!r}")
-    if not np.issubdtype(arr.dtype, np.integer):
-        raise TypeError(f"mask indices must be integers, got dtype {arr.dtype}")
-    if np.unique(arr).size != arr.size:
-        raise ValueError(f"mask has repeated indices: {mask!r}")
-    if (arr < 0).any() or (n is not None and (arr >= n).any()):
-        raise ValueError(f"mask indices {arr.tolist()} out of range for {n} observation dims")
-    return np.sort(arr.astype(np.int64))
+"""Perturbation kinds understood by ``make_perturbation`` (and the sweeps)."""
 
 
-def _check_magnitude(name: str, value: float) -> float:
-    value = float(value)
-    if not np.isfinite(value) or value < 0:
-        raise ValueError(f"{name} must be a finite number >= 0, got {value}")
-    return value
+def _magnitude(name: str, value: Any, k: int) -> np.ndarray:
+    """A finite, non-negative scalar or ``(k,)`` magnitude as a ``(k,)`` float64 vector."""
+    if isinstance(value, bool | str | bytes) or value is None:
+        raise TypeError(f"{name} must be a number or {k} numbers, got {value!r}")
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim == 0:
+        arr = np.full(k, float(arr))
+    if arr.shape != (k,):
+        raise ValueError(f"{name} must be a scalar or have shape ({k},), got {arr.shape}")
+    if not np.isfinite(arr).all() or (arr < 0).any():
+        raise ValueError(f"{name} must be finite and >= 0, got {arr.tolist()}")
+    return arr
 
 
-def _as_batch(obs: ArrayLike) -> tuple[np.ndarray, bool]:
-    """(B, n) float array and whether the input was a single 1-D observation."""
+def _check_sensor(sensor: Any) -> Sensor:
+    if not isinstance(sensor, Sensor):
+        raise TypeError(f"sensor must be a carrl.sensing.Sensor, got {type(sensor).__name__}")
+    return sensor
+
+
+def _check_obs(obs: Any, sensor: Sensor) -> tuple[np.ndarray, bool]:
+    """``(B, n)`` float array of true observations and whether a single one was given."""
     arr = obs.detach().cpu().numpy() if isinstance(obs, torch.Tensor) else np.asarray(obs)
-    if arr.ndim not in (1, 2):
-        raise ValueError(f"observations must have shape (n,) or (B, n), got {arr.shape}")
-    if not np.issubdtype(arr.dtype, np.floating):
+    single = arr.ndim == 1
+    arr = arr[None] if single else arr
+    if arr.ndim != 2 or arr.shape[1] != sensor.n_obs:
+        raise ValueError(f"observations must have shape ({sensor.n_obs},) or (B, "
+                         f"{sensor.n_obs}) for sensor {sensor.name!r}, got {np.shape(obs)}")
+    if arr.dtype.kind != "f":
         arr = arr.astype(np.float32)
     if not np.isfinite(arr).all():
         raise ValueError("observations contain NaN or inf")
-    return (arr[None] if arr.ndim == 1 else arr), arr.ndim == 1
+    return arr, single
+
+
+def _check_keys(keys: Any) -> np.ndarray:
+    arr = np.asarray(keys)
+    if arr.ndim != 2 or arr.shape[1] != 2 or arr.dtype.kind not in "iu" or (arr < 0).any():
+        raise ValueError(f"keys must be (N, 2) non-negative integers (seed, episode), got {keys!r}")
+    return arr.astype(np.int64)
 
 
 class Perturbation:
-    """Base class: ``perturbation(obs)`` returns the observed batch, same shape and dtype."""
+    """Base class: maps true observations to what the sensor reports.
 
-    mask: np.ndarray | None
+    ``start(keys, horizon)`` announces a batch of episodes (one ``(seed, episode)`` key per row;
+    noise streams are keyed by it); ``perturb(obs, rows, step)`` returns the observed rows ``rows``
+    of that batch at step ``step``. ``perturbation(obs)`` is the shortcut for one-off use: each
+    call is the next step of episodes ``(0, 0), (0, 1), ...``.
+    """
 
-    def __call__(self, obs: ArrayLike) -> np.ndarray:
-        batch, single = _as_batch(obs)
-        out = self.perturb(batch)
+    sensor: Sensor
+
+    def start(self, keys: Any, horizon: int = 0) -> None:
+        """Begin episodes ``keys``; ``horizon`` is a hint of their maximal length in steps."""
+        self._keys = _check_keys(keys)
+        self._step = 0
+
+    def perturb(self, obs: np.ndarray, rows: np.ndarray | None = None, step: int = 0) -> np.ndarray:
+        raise NotImplementedError  # pragma: no cover - interface
+
+    def errors(self, obs: np.ndarray, rows: np.ndarray | None = None,
+               step: int = 0) -> np.ndarray:
+        """The sensor errors ``delta`` ``(B, k)`` that ``perturb`` applies to ``obs``."""
+        raise NotImplementedError  # pragma: no cover - interface
+
+    def __call__(self, obs: Any) -> np.ndarray:
+        batch, single = _check_obs(obs, self.sensor)
+        keys = getattr(self, "_keys", None)
+        if keys is None or len(keys) != len(batch):
+            self.start(np.stack([np.zeros(len(batch), int), np.arange(len(batch))], axis=1))
+        out = self.perturb(batch, None, self._step)
+        self._step += 1
         return out[0] if single else out
-
-    def perturb(self, obs: np.ndarray) -> np.ndarray:  # pragma: no cover - interface
-        raise NotImplementedError
-
-    def reset(self, seed: int | None = None) -> None:
-        """Restart the random stream (a no-op for deterministic perturbations)."""
-
-    def _dims(self, n: int) -> np.ndarray:
-        if self.mask is None:
-            return np.arange(n)
-        if self.mask.max() >= n:
-            raise ValueError(f"mask {self.mask.tolist()} out of range for {n} observation dims")
-        return self.mask
 
 
 class NoPerturbation(Perturbation):
-    """The identity: the agent sees the true observation (the nominal, unperturbed setting)."""
+    """The identity: the agent sees the true observation."""
 
-    def __init__(self, mask: Any = None) -> None:
-        self.mask = _mask_indices(mask)
+    def __init__(self, sensor: Sensor) -> None:
+        self.sensor = _check_sensor(sensor)
 
-    def perturb(self, obs: np.ndarray) -> np.ndarray:
-        return obs.copy()
+    def errors(self, obs: np.ndarray, rows: np.ndarray | None = None,
+               step: int = 0) -> np.ndarray:
+        return np.zeros((len(obs), self.sensor.k))
+
+    def perturb(self, obs: np.ndarray, rows: np.ndarray | None = None, step: int = 0) -> np.ndarray:
+        return np.array(obs, copy=True)
 
     def __repr__(self) -> str:
-        return "NoPerturbation()"
+        return f"NoPerturbation(sensor={self.sensor.name!r})"
 
 
 class UniformNoise(Perturbation):
-    """``s + U[-sigma, sigma]`` on the masked dimensions (REFERENCE.md section 1), seeded.
+    """``delta ~ sigma * U[-1, 1]^k`` per step, one random stream per episode key.
 
-    The draw is ``sigma * u`` with ``u ~ U[-1, 1]`` from ``numpy.random.default_rng(seed)``, so two
-    noises with the same seed but different ``sigma`` are the same noise scaled (common random
-    numbers across magnitudes too).
+    The stream of key ``(s, e)`` is ``default_rng([seed, s, e])``; step ``t`` uses its ``t``-th
+    draw of ``k`` values. So an episode's noise does not depend on which other episodes share
+    its batch, process or ``eps`` value, and two ``sigma`` give the same noise scaled.
     """
 
-    def __init__(self, sigma: float, mask: Any = None, seed: int | Sequence[int] = 0) -> None:
-        self.sigma = _check_magnitude("sigma", sigma)
-        self.mask = _mask_indices(mask)
-        self.seed = _check_seed(seed)
-        self.rng = np.random.default_rng(self.seed)
+    def __init__(self, sigma: Any, sensor: Sensor, seed: int = 0) -> None:
+        self.sensor = _check_sensor(sensor)
+        self.sigma = _magnitude("sigma", sigma, self.sensor.k)
+        if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+            raise TypeError(f"seed must be a non-negative int, got {seed!r}")
+        self.seed = int(seed)
+        self._keys = None
 
-    def reset(self, seed: int | Sequence[int] | None = None) -> None:
-        self.rng = np.random.default_rng(self.seed if seed is None else _check_seed(seed))
+    def start(self, keys: Any, horizon: int = 0) -> None:
+        super().start(keys, horizon)
+        unique, self._row_stream = np.unique(self._keys, axis=0, return_inverse=True)
+        self._row_stream = self._row_stream.reshape(-1)
+        self._gens = [np.random.default_rng([self.seed, int(s), int(e)]) for s, e in unique]
+        self._table = np.empty((len(unique), 0, self.sensor.k))
+        self._draw(max(int(horizon), 1))
 
-    def draw(self, rows: int, n: int) -> np.ndarray:
-        """The next ``(rows, len(mask))`` offsets (also consumed when ``sigma = 0``)."""
-        k = len(self._dims(n))
-        return self.sigma * self.rng.uniform(-1.0, 1.0, size=(rows, k))
+    def _draw(self, steps: int) -> None:
+        """Extend every stream's table to at least ``steps`` steps."""
+        have = self._table.shape[1]
+        if steps <= have:
+            return
+        more = max(steps - have, have)  # grow geometrically
+        fresh = np.stack([g.uniform(-1.0, 1.0, size=(more, self.sensor.k)) for g in self._gens])
+        self._table = np.concatenate([self._table, fresh], axis=1)
 
-    def apply(self, obs: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-        """Add given offsets (from ``draw``) to the masked dims of ``obs``."""
-        out = np.array(obs, copy=True)
-        dims = self._dims(obs.shape[-1])
-        out[:, dims] = (out[:, dims] + offsets).astype(out.dtype)
-        return out
+    def errors(self, obs: np.ndarray, rows: np.ndarray | None = None,
+               step: int = 0) -> np.ndarray:
+        if self._keys is None:
+            raise RuntimeError("call start(keys) before perturb (or use perturbation(obs))")
+        rows = np.arange(len(self._keys)) if rows is None else np.asarray(rows)
+        if len(rows) != len(obs):
+            raise ValueError(f"{len(obs)} observations but {len(rows)} rows")
+        self._draw(int(step) + 1)
+        return self.sigma * self._table[self._row_stream[rows], int(step)]
 
-    def perturb(self, obs: np.ndarray) -> np.ndarray:
-        return self.apply(obs, self.draw(len(obs), obs.shape[-1]))
+    def perturb(self, obs: np.ndarray, rows: np.ndarray | None = None, step: int = 0) -> np.ndarray:
+        return self.sensor.observe_np(obs, self.errors(obs, rows, step))
 
     def __repr__(self) -> str:
-        return f"UniformNoise(sigma={self.sigma}, mask={_fmt(self.mask)}, seed={self.seed})"
-
-
-def _check_seed(seed: Any) -> int | tuple[int, ...]:
-    """An int or a tuple of ints (a ``SeedSequence`` entropy, e.g. ``(episode_seed, stream)``)."""
-    if isinstance(seed, bool) or seed is None:
-        raise TypeError(f"seed must be an int or a tuple of ints, got {seed!r}")
-    if isinstance(seed, int | np.integer):
-        return int(seed)
-    seq = tuple(seed)
-    if not seq or not all(isinstance(x, int | np.integer) and x >= 0 for x in seq):
-        raise ValueError(f"seed must be an int or a tuple of ints >= 0, got {seed!r}")
-    return tuple(int(x) for x in seq)
-
-
-def _fmt(mask: np.ndarray | None) -> str:
-    return "all" if mask is None else str(mask.tolist())
+        return f"UniformNoise(sigma={self.sigma.tolist()}, sensor={self.sensor.name!r}, " \
+               f"seed={self.seed})"
 
 
 class _GradientAttack(Perturbation):
     """Shared set-up of the targeted attacks on the nominal network."""
 
-    def __init__(self, net: Any, eps_adv: float, mask: Any = None) -> None:
+    def __init__(self, net: Any, eps_adv: Any, sensor: Sensor) -> None:
+        self.sensor = _check_sensor(sensor)
         self.net: nn.Sequential = q_network(net)
-        self.eps_adv = _check_magnitude("eps_adv", eps_adv)
-        self.mask = _mask_indices(mask)
+        self.eps_adv = _magnitude("eps_adv", eps_adv, self.sensor.k)
         self._param = next(self.net.parameters())
 
     def _setup(self, obs: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """s0 tensor, the target (worst nominal action) and the float mask over dims."""
+        """``s0``, the target (the nominal worst action) and the box radius as tensors."""
         s0 = torch.as_tensor(obs, dtype=self._param.dtype, device=self._param.device)
-        dims = torch.as_tensor(self._dims(obs.shape[-1]), device=s0.device)
-        m = torch.zeros(obs.shape[-1], dtype=s0.dtype, device=s0.device)
-        m[dims] = 1.0
         with torch.no_grad():
             target = self.net(s0).argmin(dim=1)
-        return s0, target, m
+        box = torch.as_tensor(self.eps_adv, dtype=s0.dtype, device=s0.device)
+        return s0, target, box
 
-    def _grad(self, s: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Gradient of the per-sample cross-entropy towards ``target`` and the losses."""
-        s = s.detach().requires_grad_(True)
+    def _grad(self, s0: torch.Tensor, delta: torch.Tensor,
+              target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Gradient in ``delta`` of the per-sample cross-entropy towards ``target``; the losses."""
+        delta = delta.detach().requires_grad_(True)
         with torch.enable_grad():
-            losses = nn.functional.cross_entropy(self.net(s), target, reduction="none")
-            (grad,) = torch.autograd.grad(losses.sum(), s)
+            logits = self.net(self.sensor.observe(s0, delta))
+            losses = nn.functional.cross_entropy(logits, target, reduction="none")
+            (grad,) = torch.autograd.grad(losses.sum(), delta)
         return grad, losses.detach()
 
-    def _losses(self, s: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        with torch.no_grad():
-            return nn.functional.cross_entropy(self.net(s), target, reduction="none")
+    def _fgst(self, s0: torch.Tensor, target: torch.Tensor, box: torch.Tensor) -> torch.Tensor:
+        """FGST's error: one signed step of the full box down the loss, from ``delta = 0``.
 
-    def _out(self, s: torch.Tensor, like: np.ndarray) -> np.ndarray:
-        return s.detach().cpu().numpy().astype(like.dtype, copy=False)
+        A component with an exactly zero gradient carries no information and stays 0.
+        """
+        zero = torch.zeros(len(s0), self.sensor.k, dtype=s0.dtype, device=s0.device)
+        grad, _ = self._grad(s0, zero, target)
+        return -box * grad.sign()
+
+    def perturb(self, obs: np.ndarray, rows: np.ndarray | None = None, step: int = 0) -> np.ndarray:
+        return self.sensor.observe_np(obs, self.errors(obs, rows, step))
 
 
 class FGST(_GradientAttack):
-    """The paper's targeted fast gradient sign attack (REFERENCE.md section 1), batched.
+    """The paper's targeted fast gradient sign attack, through the sensor model, batched.
 
-    Target: the nominal worst action ``argmin_a Q(s0, a)``; loss: softmax cross-entropy with
-    the Q-values as logits; one signed step of size ``eps_adv`` *down* that loss on the masked
-    dimensions, which pushes the agent towards its worst action. The result is on the boundary
-    of the ``eps_adv`` box in every masked dimension whose gradient is non-zero (a dimension with
-    an exactly zero gradient carries no information and is left unperturbed, as ``sign(0) = 0``).
+    Target: the nominal worst action ``argmin_a Q(s0, a)``; loss: softmax cross-entropy with the
+    Q-values as logits; one signed step of size ``eps_adv`` of the sensor error *down* that loss.
     The adversary attacks the nominal network, whatever defense the agent runs.
     """
 
-    def perturb(self, obs: np.ndarray) -> np.ndarray:
-        if self.eps_adv == 0.0:
-            return obs.copy()
-        s0, target, m = self._setup(obs)
-        grad, _ = self._grad(s0, target)
-        return self._out(s0 - self.eps_adv * m * grad.sign(), obs)
+    def errors(self, obs: np.ndarray, rows: np.ndarray | None = None,
+               step: int = 0) -> np.ndarray:
+        if not self.eps_adv.any():
+            return np.zeros((len(obs), self.sensor.k))
+        s0, target, box = self._setup(obs)
+        return self._fgst(s0, target, box).detach().cpu().numpy().astype(np.float64)
 
     def __repr__(self) -> str:
-        return f"FGST(eps_adv={self.eps_adv}, mask={_fmt(self.mask)})"
+        return f"FGST(eps_adv={self.eps_adv.tolist()}, sensor={self.sensor.name!r})"
 
 
 class PGD(_GradientAttack):
-    """Projected gradient descent on FGST's targeted loss, inside the ``eps_adv`` box.
+    """Projected gradient descent on FGST's targeted loss, inside the ``eps_adv`` box of errors.
 
-    Starts from the FGST point, takes ``steps`` signed steps of ``step_size`` (default
-    ``2.5 * eps_adv / steps``, Madry et al.) down the cross-entropy towards the nominal worst
-    action, projecting back onto the box after each, and returns per sample the iterate with
-    the lowest loss (so it is never weaker than FGST on the attack objective).
+    Starts from the FGST error, takes ``steps`` signed steps of ``step_size`` (default
+    ``2.5 * eps_adv / steps``, Madry et al.) down the cross-entropy, projecting onto the box after
+    each, and returns per sample the iterate with the lowest loss (never weaker than FGST on the
+    attack objective).
     """
 
-    def __init__(
-        self,
-        net: Any,
-        eps_adv: float,
-        mask: Any = None,
-        steps: int = 10,
-        step_size: float | None = None,
-    ) -> None:
-        super().__init__(net, eps_adv, mask)
-        if int(steps) != steps or steps < 1:
+    def __init__(self, net: Any, eps_adv: Any, sensor: Sensor, steps: int = 10,
+                 step_size: Any = None) -> None:
+        super().__init__(net, eps_adv, sensor)
+        if isinstance(steps, bool) or int(steps) != steps or steps < 1:
             raise ValueError(f"steps must be a positive integer, got {steps}")
         self.steps = int(steps)
         if step_size is None:
-            step_size = 2.5 * self.eps_adv / self.steps
-        self.step_size = _check_magnitude("step_size", step_size)
+            self.step_size = 2.5 * self.eps_adv / self.steps
+        else:
+            self.step_size = _magnitude("step_size", step_size, self.sensor.k)
 
-    def perturb(self, obs: np.ndarray) -> np.ndarray:
-        if self.eps_adv == 0.0:
-            return obs.copy()
-        s0, target, m = self._setup(obs)
-        lo, hi = s0 - self.eps_adv * m, s0 + self.eps_adv * m
-        grad, _ = self._grad(s0, target)
-        s = s0 - self.eps_adv * m * grad.sign()
-        best = s.clone()
-        best_loss = torch.full((len(s),), float("inf"), dtype=s.dtype, device=s.device)
+    def errors(self, obs: np.ndarray, rows: np.ndarray | None = None,
+               step: int = 0) -> np.ndarray:
+        if not self.eps_adv.any():
+            return np.zeros((len(obs), self.sensor.k))
+        s0, target, box = self._setup(obs)
+        alpha = torch.as_tensor(self.step_size, dtype=s0.dtype, device=s0.device)
+        delta = self._fgst(s0, target, box)
+        best = delta.clone()
+        best_loss = torch.full((len(s0),), float("inf"), dtype=s0.dtype, device=s0.device)
         for _ in range(self.steps):
-            grad, loss = self._grad(s, target)
+            grad, loss = self._grad(s0, delta, target)
             better = loss < best_loss
-            best[better], best_loss[better] = s[better], loss[better]
-            s = torch.minimum(torch.maximum(s - self.step_size * m * grad.sign(), lo), hi)
-        loss = self._losses(s, target)
+            best[better], best_loss[better] = delta[better], loss[better]
+            delta = torch.maximum(torch.minimum(delta - alpha * grad.sign(), box), -box)
+        with torch.no_grad():
+            logits = self.net(self.sensor.observe(s0, delta))
+            loss = nn.functional.cross_entropy(logits, target, reduction="none")
         better = loss < best_loss
-        best[better] = s[better]
-        return self._out(best, obs)
+        best[better] = delta[better]
+        return best.detach().cpu().numpy().astype(np.float64)
 
     def __repr__(self) -> str:
-        return (
-            f"PGD(eps_adv={self.eps_adv}, mask={_fmt(self.mask)}, steps={self.steps}, "
-            f"step_size={self.step_size})"
-        )
+        return (f"PGD(eps_adv={self.eps_adv.tolist()}, sensor={self.sensor.name!r}, "
+                f"steps={self.steps})")
 
 
 def make_perturbation(
     kind: str,
-    magnitude: float,
+    magnitude: Any,
+    sensor: Sensor,
     *,
     net: Any = None,
-    mask: Any = None,
     seed: int = 0,
     pgd_steps: int = 10,
-    pgd_step_size: float | None = None,
+    pgd_step_size: Any = None,
 ) -> Perturbation:
     """Build a perturbation from its sweep name (one of ``PERTURBATIONS``) and magnitude.
 
     ``magnitude`` is ``sigma`` for ``"uniform"`` and ``eps_adv`` for ``"fgst"``/``"pgd"`` (which
-    need ``net``, the nominal network they attack); ``"none"`` takes magnitude 0.
+    need ``net``, the nominal network they attack), in the sensor's units; ``"none"`` takes 0.
     """
     if kind not in PERTURBATIONS:
         raise ValueError(f"unknown perturbation {kind!r}; expected one of {PERTURBATIONS}")
-    magnitude = _check_magnitude(f"magnitude of {kind!r}", magnitude)
+    sensor = _check_sensor(sensor)
+    mag = _magnitude(f"magnitude of {kind!r}", magnitude, sensor.k)
     if kind == "none":
-        if magnitude != 0.0:
+        if mag.any():
             raise ValueError(f"perturbation 'none' takes magnitude 0, got {magnitude}")
-        return NoPerturbation(mask)
+        return NoPerturbation(sensor)
     if kind == "uniform":
-        return UniformNoise(magnitude, mask, seed)
+        return UniformNoise(magnitude, sensor, seed)
     if net is None:
         raise ValueError(f"perturbation {kind!r} attacks a network: pass net=")
     if kind == "fgst":
-        return FGST(net, magnitude, mask)
-    return PGD(net, magnitude, mask, steps=pgd_steps, step_size=pgd_step_size)
+        return FGST(net, magnitude, sensor)
+    return PGD(net, magnitude, sensor, steps=pgd_steps, step_size=pgd_step_size)
 
 
 class PerturbedObservation(gymnasium.Wrapper):
     """Hand the agent a perturbed observation while the environment keeps the true state.
 
-    ``info["true_obs"]`` and ``info["observed_obs"]`` hold both, for plots and recordings.
-    ``reset(seed=s)`` also restarts a noise's random stream from ``s`` (reproducible episodes).
+    ``info["true_obs"]`` and ``info["observed_obs"]`` hold both. Each reset starts a new episode
+    key: ``reset(seed=s)`` makes it ``(s, 0)``, later resets ``(s, 1), (s, 2), ...``; pass
+    ``options={"episode_key": (s, e)}`` to replay episode ``e`` of seed ``s`` of a sweep
+    (other options go to the wrapped env).
     """
 
     def __init__(self, env: gymnasium.Env, perturbation: Perturbation) -> None:
@@ -320,56 +341,34 @@ class PerturbedObservation(gymnasium.Wrapper):
         if not isinstance(perturbation, Perturbation):
             raise TypeError(f"expected a carrl.attacks.Perturbation, got {type(perturbation)}")
         self.perturbation = perturbation
+        self._key = (0, -1)
+        self._t = 0
 
     def _observe(self, obs: np.ndarray, info: dict[str, Any]) -> tuple[np.ndarray, dict]:
-        observed = self.perturbation(np.asarray(obs))
+        true = np.asarray(obs)
+        observed = self.perturbation.perturb(true[None], np.array([0]), self._t)[0]
+        self._t += 1
         info = dict(info)
-        info["true_obs"] = np.asarray(obs).copy()
+        info["true_obs"] = true.copy()
         info["observed_obs"] = observed
         return observed, info
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        obs, info = self.env.reset(seed=seed, options=options)
-        if seed is not None:
-            self.perturbation.reset(seed)
+        options = dict(options or {})
+        key = options.pop("episode_key", None)
+        if key is not None:
+            self._key = (int(key[0]), int(key[1]))
+        elif seed is not None:
+            self._key = (int(seed), 0)
+        else:
+            self._key = (self._key[0], self._key[1] + 1)
+        obs, info = self.env.reset(seed=seed, options=options or None)
+        self.perturbation.start(np.array([self._key]))
+        self._t = 0
         return self._observe(obs, info)
 
-    def step(self, action):
+    def step(self, action: Any):
         obs, reward, terminated, truncated, info = self.env.step(action)
         observed, info = self._observe(obs, info)
         return observed, reward, terminated, truncated, info
 
-
-class PerturbedBatch:
-    """The batched twin of ``PerturbedObservation`` for ``carrl.envs.BatchedCollisionAvoidance``.
-
-    ``reset() -> observed``; ``step(actions) -> (observed, reward, terminated, truncated, info)``
-    with ``info["true_obs"]``/``info["observed_obs"]`` (N, n). Every row is perturbed on every
-    step, ended episodes included, so a noise's draws for row ``i`` at step ``t`` do not depend
-    on when other rows end. Other attributes (``active``, ``done``, ...) pass through.
-    """
-
-    def __init__(self, env: Any, perturbation: Perturbation) -> None:
-        if not isinstance(perturbation, Perturbation):
-            raise TypeError(f"expected a carrl.attacks.Perturbation, got {type(perturbation)}")
-        self.env = env
-        self.perturbation = perturbation
-        self.true_obs: np.ndarray | None = None
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.env, name)
-
-    def reset(self, *args: Any, **kwargs: Any) -> np.ndarray:
-        out = self.env.reset(*args, **kwargs)
-        obs = out[0] if isinstance(out, tuple) else out
-        self.true_obs = np.asarray(obs)
-        return self.perturbation(self.true_obs)
-
-    def step(self, actions: Sequence[int] | np.ndarray):
-        obs, reward, terminated, truncated, info = self.env.step(actions)
-        self.true_obs = np.asarray(obs)
-        observed = self.perturbation(self.true_obs)
-        info = dict(info)
-        info["true_obs"] = self.true_obs.copy()
-        info["observed_obs"] = observed
-        return observed, reward, terminated, truncated, info

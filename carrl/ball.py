@@ -115,21 +115,18 @@ class Ball:
         """Bool ``(n,)``: the dimensions some row lets move (``eps > 0``)."""
         return (self.eps > 0).any(axis=0)
 
-    def contains(self, points: Any, rtol: float = 1e-6, atol: float = 1e-7) -> np.ndarray:
-        """Bool ``(B,)``: whether each row of ``points`` lies in its ball (float slack allowed).
+    def contains(self, points: Any, rtol: float = 1e-6, atol: float = 1e-6) -> np.ndarray:
+        """Bool ``(B,)``: whether each row of ``points`` lies in its ball, up to float slack.
 
-        A pinned dimension (``eps = 0``) must match the center within ``atol``.
+        Each coordinate may differ by ``atol`` more than the ball allows (float32 observations
+        round to about 1e-6 at a few metres) and the norm may exceed 1 by ``rtol``; a pinned
+        dimension (``eps = 0``) must match the center within ``atol``.
         """
         s = _as_array("points", points).reshape(self.center.shape)
-        d = np.abs(s - self.center)
+        d = np.maximum(np.abs(s - self.center) - atol, 0.0)
         eps = np.broadcast_to(self.eps, d.shape)
         pinned = eps == 0
-        if (d[pinned] > atol).any():
-            bad = np.zeros(d.shape, dtype=bool)
-            bad[pinned] = d[pinned] > atol
-            ok_pinned = ~bad.any(axis=1)
-        else:
-            ok_pinned = np.ones(len(d), dtype=bool)
+        ok = ~(pinned & (d > 0)).any(axis=1)
         scaled = np.where(pinned, 0.0, d / np.where(pinned, 1.0, eps))
         if self.p == math.inf:
             norm = scaled.max(axis=1)
@@ -137,7 +134,7 @@ class Ball:
             norm = scaled.sum(axis=1)
         else:
             norm = np.sqrt((scaled * scaled).sum(axis=1))
-        return ok_pinned & (norm <= 1.0 + rtol + atol)
+        return ok & (norm <= 1.0 + rtol)
 
     def __repr__(self) -> str:
         eps = self.eps[0] if self.eps.shape[0] == 1 else self.eps

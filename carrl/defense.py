@@ -1,45 +1,34 @@
-"""The CARRL policy: act on certified lower bounds of the Q-values (paper section 4).
+"""The CARRL policy: act on certified lower bounds of the Q-values (paper Sec. 4, eq. 8).
 
 ``CARRLPolicy`` wraps a trained DQN and picks ``argmax_a Q_L(s_obs, a)``, where ``Q_L`` is the
-certified lower bound of ``Q(s, a)`` over the ball of radius ``eps`` around the observation
-(``carrl.bounds.q_bounds``), i.e. the action that is best in the worst case over the states the
-true state could be. With ``eps = 0`` it is the nominal DQN. It has SB3's ``predict`` signature,
-so it drops into ``stable_baselines3.common.evaluation.evaluate_policy`` and into our sweeps.
+certified lower bound of ``Q(s, a)`` over the ball around the observation that must contain the
+true state (``carrl.bounds``), i.e. the action that is best in the worst case. Fast-Lin, the
+paper's relaxation, is the default; CROWN and IBP are our extensions. With ``eps = 0`` it is the
+nominal DQN. It has SB3's ``predict`` signature, so it drops into
+``stable_baselines3.common.evaluation.evaluate_policy`` and into the sweeps.
+
+The radius: with a ``sensor`` (``carrl.sensing``), ``eps`` is the assumed sensor error (e.g.
+metres of the other agent's position) and the ball's per-dimension radius is
+``sensor.radius(obs, eps, p)``, which also covers what the observation derives from the sensed
+quantity. Without one, ``eps`` is the ball's radius on every input dimension directly (a scalar
+or one value per dimension).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
+from carrl.ball import Ball, check_p
+from carrl.bounds import METHODS, QBounds, prepare, q_bounds
 from carrl.networks import q_network
+from carrl.sensing import Sensor
 
-__all__ = ["CARRLPolicy", "Decision", "eps_vector", "certified_actions"]
-
-METHODS = ("ibp", "fast-lin", "crown")
-
-
-def eps_vector(eps: float, n: int, mask: Any = None) -> np.ndarray:
-    """A per-dimension radius: ``eps`` on the ``mask`` dims (all if None), 0 elsewhere.
-
-    For collision avoidance ``eps_vector(0.1, 11, carrl.envs.OTHER_POSITION)``: only the other
-    agent's observed position is uncertain.
-    """
-    eps = float(eps)
-    if not np.isfinite(eps) or eps < 0:
-        raise ValueError(f"eps must be a finite number >= 0, got {eps}")
-    out = np.zeros(int(n), dtype=np.float32)
-    if mask is None:
-        out[:] = eps
-    else:
-        idx = np.asarray(mask)
-        if idx.size == 0 or (np.issubdtype(idx.dtype, np.integer) and (idx >= n).any()):
-            raise ValueError(f"mask {mask!r} is empty or out of range for {n} dims")
-        out[idx] = eps
-    return out
+__all__ = ["CARRLPolicy", "Decision", "certified_actions"]
 
 
 def certified_actions(
@@ -69,72 +58,83 @@ class Decision:
 class CARRLPolicy:
     """Certified-robust action selection on top of a trained DQN.
 
-    ``net_or_model``: an ``nn.Sequential``, SB3 ``DQN`` or ``QNetwork`` (see
-    ``carrl.networks``). ``eps``: scalar (all dims), ``(n,)`` per-dimension radius, or ``(B, n)``
-    one radius per row of a batch (sweeps run many ``eps`` in one batch). ``p``: the ball's norm.
-    ``method``: ``"ibp"``, ``"fast-lin"`` or ``"crown"``. After ``predict``, ``self.certified``
-    (bool per decision) and ``self.last_bounds`` (``QBounds``) describe the last call.
+    ``model``: an ``nn.Sequential``, SB3 ``DQN`` or ``QNetwork`` (``carrl.networks``). ``eps``:
+    with a ``sensor``, the sensor error radius (scalar or one value per error component);
+    without, the ball's radius on every input (scalar or ``(n,)``). ``p``: the ball's norm.
+    ``method``: one of ``carrl.bounds.METHODS`` (default ``"fast-lin"``, the paper's). After
+    ``predict``, ``self.certified`` and ``self.last_bounds`` describe the last call.
     """
 
     def __init__(
-        self, net_or_model: Any, eps: Any = 0.0, p: float = float("inf"), method: str = "crown"
+        self,
+        model: Any,
+        eps: Any = 0.0,
+        *,
+        sensor: Sensor | None = None,
+        p: float = math.inf,
+        method: str = "fast-lin",
     ) -> None:
-        from carrl.bounds import prepare  # imported here: bounds may be replaced by a stand-in
-
-        self.net = q_network(net_or_model)
-        self._prepared = prepare(self.net)  # the (W, b) layers, extracted once
-        self.n_inputs = int(self._prepared.n_inputs)
-        self.n_actions = int(self._prepared.n_outputs)
+        self.net = q_network(model)
+        self._param = next(self.net.parameters())
+        layers = prepare(self.net)
+        self.n_inputs = int(layers.n_inputs)
+        self.n_actions = int(layers.n_outputs)
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
-        if p not in (1, 2, float("inf")):
-            raise ValueError(f"p must be 1, 2 or inf, got {p!r}")
-        self.p = float(p)
+        if sensor is not None:
+            if not isinstance(sensor, Sensor):
+                raise TypeError(f"sensor must be a carrl.sensing.Sensor, got {type(sensor)}")
+            if sensor.n_obs != self.n_inputs:
+                raise ValueError(f"sensor {sensor.name!r} describes {sensor.n_obs} inputs, the "
+                                 f"network takes {self.n_inputs}")
+        self.sensor = sensor
+        self.p = check_p(p)
         self.method = method
-        self.eps = self._check_eps(eps)
-        self._param = next(self.net.parameters())
+        if eps is None:
+            raise TypeError("eps must be a number or an array of numbers, got None")
+        self.radius(np.zeros((1, self.n_inputs)), eps)  # validates eps once, here
+        self.eps = np.asarray(eps, dtype=np.float64)
         self.certified: np.ndarray | None = None
-        self.last_bounds: Any = None
+        self.last_bounds: QBounds | None = None
 
-    def _check_eps(self, eps: Any) -> np.ndarray:
-        arr = np.asarray(eps, dtype=np.float64)
-        if arr.ndim == 0:
-            arr = np.full(self.n_inputs, float(arr))
-        if arr.shape[-1] != self.n_inputs or arr.ndim > 2:
-            raise ValueError(f"eps must be scalar, ({self.n_inputs},) or (B, {self.n_inputs}), got "
-                             f"shape {arr.shape}")
-        if not np.isfinite(arr).all() or (arr < 0).any():
-            raise ValueError("eps entries must be finite and >= 0")
-        return arr.astype(np.float32)
+    def radius(self, obs: np.ndarray, eps: Any = None) -> np.ndarray:
+        """The ball's per-dimension radius ``(B, n)`` around each observation ``obs`` (B, n).
+
+        ``eps`` defaults to ``self.eps``; raises ``ValueError``/``TypeError`` for a bad one.
+        """
+        e = self.eps if eps is None else eps
+        if self.sensor is not None:
+            return self.sensor.radius(obs, e, self.p)
+        return np.broadcast_to(Ball(obs, e, self.p).eps, np.shape(obs)).copy()
+
+    def q_values(self, obs: Any) -> np.ndarray:
+        """The nominal network's Q-values ``(B, A)`` of observations ``(B, n)``."""
+        with torch.no_grad():
+            return self.net(torch.as_tensor(np.asarray(obs), dtype=self._param.dtype)).numpy()
 
     def decide(self, obs: Any, eps: Any = None) -> Decision:
-        """Batched CARRL decision for ``obs`` (B, n) with radius ``eps`` (default ``self.eps``).
+        """Batched CARRL decision for ``obs`` (B, n) with ``eps`` (default ``self.eps``).
 
-        Rows whose radius is all zero take the nominal forward pass (exactly the DQN's argmax,
-        and cheaper); the others the certified lower bounds, all actions in one call.
+        ``eps`` may differ per row (``(B,)`` or ``(B, k)`` sensor errors, ``(B, n)`` radii):
+        sweeps decide many ``eps`` values in one batch. Rows whose ball is a point take the
+        nominal forward pass (exactly the DQN's argmax, and cheaper); the others the certified
+        lower bounds, all actions in one call.
         """
-        from carrl.bounds import QBounds, q_bounds
-
         s = torch.as_tensor(np.asarray(obs), dtype=self._param.dtype)
         if s.ndim != 2 or s.shape[1] != self.n_inputs:
             raise ValueError(f"obs must have shape (B, {self.n_inputs}), got {tuple(s.shape)}")
         if not torch.isfinite(s).all():
             raise ValueError("obs contains NaN or inf")  # the nominal path would argmax garbage
-        e = self.eps if eps is None else self._check_eps(eps)
-        e = np.array(np.broadcast_to(e, s.shape))
-        robust = (e > 0).any(axis=1)
+        radius = self.radius(s.numpy(), eps)
+        robust = (radius > 0).any(axis=1)
         with torch.no_grad():
-            if robust.all():
-                b = q_bounds(self._prepared, s, torch.as_tensor(e), p=self.p, method=self.method)
-                lower, upper = b.lower, b.upper
-            else:
-                lower = self.net(s)
-                upper = lower.clone()
-                if robust.any():
-                    idx = torch.as_tensor(np.flatnonzero(robust))
-                    b = q_bounds(self._prepared, s[idx], torch.as_tensor(e[robust]), p=self.p,
-                                 method=self.method)
-                    lower[idx], upper[idx] = b.lower.to(lower.dtype), b.upper.to(lower.dtype)
+            lower = self.net(s)
+            upper = lower.clone()
+            if robust.any():
+                idx = torch.as_tensor(np.flatnonzero(robust))
+                b = q_bounds(prepare(self.net), s[idx].numpy(), radius[robust], p=self.p,
+                             method=self.method)
+                lower[idx], upper[idx] = b.lower.to(lower.dtype), b.upper.to(lower.dtype)
         actions = lower.argmax(dim=1)
         certified = certified_actions(actions, lower, upper)
         self.last_bounds = QBounds(lower=lower, upper=upper)
@@ -161,4 +161,5 @@ class CARRLPolicy:
         return decision.actions, None
 
     def __repr__(self) -> str:
-        return f"CARRLPolicy(eps={self.eps.tolist()}, p={self.p}, method={self.method!r})"
+        sensor = "" if self.sensor is None else f", sensor={self.sensor.name!r}"
+        return f"CARRLPolicy(eps={self.eps.tolist()}{sensor}, p={self.p:g}, method={self.method!r})"

@@ -65,7 +65,8 @@ class Sensor:
     def radius(self, obs: np.ndarray, eps: Any, p: float) -> np.ndarray:
         """Per-dimension CARRL radius ``(B, n_obs)`` for sensor errors with ``||delta||_p <= eps``.
 
-        ``eps`` is a scalar or one value per error component (the sensor's units).
+        ``eps`` (the sensor's units): a scalar, one value per error component ``(k,)``, one per
+        row ``(B,)`` or one per row and component ``(B, k)`` (see ``error_radius``).
         """
         raise NotImplementedError
 
@@ -77,16 +78,27 @@ class Sensor:
             out = self.observe(t, as_delta(delta, len(obs), self.k, t))
         return out.numpy().astype(obs.dtype, copy=False)
 
-    def error_radius(self, eps: Any) -> np.ndarray:
-        """``eps`` as a non-negative ``(k,)`` vector of per-component error radii."""
+    def error_radius(self, eps: Any, rows: int) -> np.ndarray:
+        """``eps`` as a ``(rows, k)`` array of per-component error radii.
+
+        Accepts a scalar, one value per component ``(k,)``, one per row ``(rows,)`` (or
+        ``(rows, 1)``) or one per row and component ``(rows, k)``; a 1-D array of length ``k``
+        is always read per component.
+        """
+        if isinstance(eps, bool | str | bytes) or eps is None:
+            raise TypeError(f"{self.name}: eps must be a number or an array, got {eps!r}")
         e = np.asarray(eps, dtype=np.float64)
         if e.ndim == 0:
-            e = np.full(self.k, float(e))
-        if e.shape != (self.k,):
+            e = np.full((rows, self.k), float(e))
+        elif e.shape == (self.k,):
+            e = np.broadcast_to(e, (rows, self.k))
+        elif e.shape in ((rows,), (rows, 1)):
+            e = np.broadcast_to(e.reshape(rows, 1), (rows, self.k))
+        if e.shape != (rows, self.k):
             raise ValueError(f"{self.name}: eps must be a scalar or have shape ({self.k},), "
-                             f"got {e.shape}")
+                             f"({rows},) or ({rows}, {self.k}), got {np.shape(eps)}")
         if not np.isfinite(e).all() or (e < 0).any():
-            raise ValueError(f"{self.name}: eps must be finite and >= 0, got {e.tolist()}")
+            raise ValueError(f"{self.name}: eps must be finite and >= 0")
         return e
 
     def __repr__(self) -> str:
@@ -121,5 +133,5 @@ class DirectSensor(Sensor):
     def radius(self, obs: np.ndarray, eps: Any, p: float) -> np.ndarray:
         check_p(p)
         out = np.zeros((len(obs), self.n_obs))
-        out[:, list(self.moved)] = self.error_radius(eps) * self.scale
+        out[:, list(self.moved)] = self.error_radius(eps, len(obs)) * self.scale
         return out

@@ -1,4 +1,4 @@
-"""Tests of carrl.attacks: uniform noise, FGST, PGD and the observation wrappers."""
+"""Tests of carrl.attacks: uniform noise, FGST, PGD through sensor models, and the wrapper."""
 
 from __future__ import annotations
 
@@ -6,7 +6,6 @@ import gymnasium
 import numpy as np
 import pytest
 import torch
-from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from nets import random_net  # tests/nets.py
@@ -16,13 +15,23 @@ from carrl.attacks import (
     FGST,
     PGD,
     NoPerturbation,
-    PerturbedBatch,
     PerturbedObservation,
     UniformNoise,
     make_perturbation,
 )
+from carrl.ball import Ball
+from carrl.envs import SENSED_POSITION, BatchedCollisionAvoidance, paper_cases
+from carrl.envs.cartpole import CARTPOLE_SENSOR
+from carrl.sensing import DirectSensor
 
 torch.set_num_threads(1)
+
+
+def direct(mask, n: int = 6) -> DirectSensor:
+    return DirectSensor("test", n, mask)
+
+
+ALL6 = direct(range(6))
 
 
 def known_net() -> nn.Sequential:
@@ -49,9 +58,9 @@ def test_fgst_known_net_moves_towards_worst_action() -> None:
     with torch.no_grad():
         assert net(torch.as_tensor(s0)).argmax().item() == 1  # nominal: action 1 (0.5)
     # The worst nominal action is 2 (-s0); to make it look best the attack must lower s0.
-    adv = FGST(net, 0.3, mask=[0])(s0)
+    adv = FGST(net, 0.3, direct([0], 2))(s0)
     np.testing.assert_allclose(adv, [[0.2 - 0.3, 0.0]], atol=1e-6)
-    adv = FGST(net, 1.0, mask=[0])(s0)
+    adv = FGST(net, 1.0, direct([0], 2))(s0)
     with torch.no_grad():
         assert net(torch.as_tensor(adv)).argmax().item() == 2  # now the agent picks the worst
     # Dimension 1 has a non-zero gradient but is not in the mask: untouched.
@@ -69,7 +78,7 @@ def test_fgst_analytic_gradient_sign() -> None:
     onehot = np.eye(3)[q.argmin(1)]
     grad = (p - onehot) @ np.array([[1.0, 0.0], [0.0, 0.1], [-1.0, 0.0]])
     expected = s0 - 0.25 * np.sign(grad)
-    np.testing.assert_allclose(FGST(net, 0.25, mask=None)(s0), expected, atol=1e-6)
+    np.testing.assert_allclose(FGST(net, 0.25, direct([0, 1], 2))(s0), expected, atol=1e-6)
 
 
 @settings(max_examples=25, deadline=None)
@@ -81,7 +90,7 @@ def test_fgst_analytic_gradient_sign() -> None:
 def test_fgst_lies_on_the_box_boundary(seed: int, eps_adv: float, mask: list[int]) -> None:
     net = random_net(seed)
     s0 = np.random.default_rng(seed).normal(size=(32, 6)).astype(np.float32)
-    delta = FGST(net, eps_adv, mask=mask)(s0) - s0
+    delta = FGST(net, eps_adv, direct(mask))(s0) - s0
     others = np.setdiff1d(np.arange(6), mask)
     np.testing.assert_allclose(np.abs(delta[:, mask]), eps_adv, rtol=1e-5, atol=1e-6)
     assert (delta[:, others] == 0).all()
@@ -91,8 +100,8 @@ def test_fgst_lowers_the_targeted_loss_and_pgd_is_at_least_as_strong() -> None:
     net = random_net(3)
     s0 = np.random.default_rng(3).normal(size=(256, 6)).astype(np.float32)
     eps_adv, mask = 0.2, [1, 2]
-    fgst = FGST(net, eps_adv, mask)(s0)
-    pgd = PGD(net, eps_adv, mask, steps=20)(s0)
+    fgst = FGST(net, eps_adv, direct(mask))(s0)
+    pgd = PGD(net, eps_adv, direct(mask), steps=20)(s0)
     base, l_fgst, l_pgd = (ce_to_worst(net, s, s0) for s in (s0, fgst, pgd))
     assert (l_fgst < base).mean() > 0.9  # a first-order step: lowers the loss almost always
     assert (l_pgd <= l_fgst + 1e-6).all()  # never weaker than FGST on its objective
@@ -113,49 +122,66 @@ def test_attack_accepts_sb3_model_and_single_observation() -> None:
     model = DQN("MlpPolicy", "CartPole-v1", policy_kwargs={"net_arch": [4, 4]}, seed=0,
                 learning_starts=0, device="cpu")
     obs = np.array([0.01, -0.02, 0.03, 0.04], dtype=np.float32)
-    adv = FGST(model, 0.05)(obs)
+    adv = FGST(model, 0.05, CARTPOLE_SENSOR)(obs)
     assert adv.shape == (4,) and adv.dtype == np.float32
     np.testing.assert_allclose(np.abs(adv - obs), 0.05, atol=1e-6)
 
 
 def test_uniform_noise_range_seed_and_common_random_numbers() -> None:
     obs = np.zeros((2000, 11), dtype=np.float32)
-    a = UniformNoise(0.4, mask=[4, 5], seed=7)(obs)
+    sensor = direct([4, 5], 11)
+    a = UniformNoise(0.4, sensor, seed=7)(obs)
     assert (a[:, [4, 5]] != 0).all() and (np.delete(a, [4, 5], axis=1) == 0).all()
     assert np.abs(a).max() <= 0.4 and np.abs(a).max() > 0.39
     assert abs(a[:, 4].mean()) < 0.03  # centred
-    np.testing.assert_array_equal(a, UniformNoise(0.4, mask=[4, 5], seed=7)(obs))
-    assert not np.array_equal(a, UniformNoise(0.4, mask=[4, 5], seed=8)(obs))
-    half = UniformNoise(0.2, mask=[4, 5], seed=7)(obs)  # same seed: the same noise, scaled
+    np.testing.assert_array_equal(a, UniformNoise(0.4, sensor, seed=7)(obs))
+    assert not np.array_equal(a, UniformNoise(0.4, sensor, seed=8)(obs))
+    half = UniformNoise(0.2, sensor, seed=7)(obs)  # same seed: the same noise, scaled
     np.testing.assert_allclose(half, a / 2, atol=1e-6)
-    noise = UniformNoise(0.4, mask=[4, 5], seed=7)
-    first = noise(obs[:5])
-    noise.reset()
-    np.testing.assert_array_equal(noise(obs[:5]), first)
-    boolean = UniformNoise(0.4, mask=np.arange(11) >= 9, seed=0)(obs[:3])
-    assert (boolean[:, :9] == 0).all() and (boolean[:, 9:] != 0).all()
+
+
+def test_noise_streams_are_keyed_by_episode_not_by_batch() -> None:
+    """Episode (s, e) at step t gets the same error in any batch, order or row position."""
+    sensor = direct([4, 5], 11)
+    keys = np.array([[0, 0], [0, 1], [3, 7], [3, 7]])
+    noise = UniformNoise(0.5, sensor, seed=1)
+    noise.start(keys, horizon=2)
+    steps = [noise.errors(np.zeros((4, 11)), np.arange(4), t) for t in range(5)]
+    assert all(np.array_equal(d[2], d[3]) for d in steps)  # same key, same stream
+    assert not np.array_equal(steps[0][0], steps[1][0])  # a new draw every step
+    alone = UniformNoise(0.5, sensor, seed=1)
+    alone.start(np.array([[3, 7], [9, 9]]))
+    for t in (0, 4):  # a later step first: the table grows on demand
+        np.testing.assert_array_equal(alone.errors(np.zeros((1, 11)), np.array([0]), t),
+                                      steps[t][2:3])
+    # Rows that ended are simply not asked: the others' draws do not move.
+    np.testing.assert_array_equal(noise.errors(np.zeros((1, 11)), np.array([1]), 2),
+                                  steps[2][1:2])
 
 
 def test_zero_magnitudes_and_identity() -> None:
     net = random_net(0)
     s0 = np.random.default_rng(0).normal(size=(8, 6)).astype(np.float32)
-    for pert in (FGST(net, 0.0), PGD(net, 0.0), UniformNoise(0.0), NoPerturbation()):
+    for pert in (FGST(net, 0.0, ALL6), PGD(net, 0.0, ALL6), UniformNoise(0.0, ALL6),
+                 NoPerturbation(ALL6)):
         np.testing.assert_array_equal(pert(s0), s0)
 
 
 @pytest.mark.parametrize(
     "make",
     [
-        lambda net: UniformNoise(-0.1),
-        lambda net: UniformNoise(float("nan")),
-        lambda net: FGST(net, -1.0),
-        lambda net: PGD(net, 0.1, steps=0),
-        lambda net: FGST(net, 0.1, mask=[]),
-        lambda net: FGST(net, 0.1, mask=[1, 1]),
-        lambda net: make_perturbation("gaussian", 0.1, net=net),
-        lambda net: make_perturbation("fgst", 0.1),
-        lambda net: make_perturbation("none", 0.1),
-        lambda net: make_perturbation("uniform", -0.1),
+        lambda net: UniformNoise(-0.1, ALL6),
+        lambda net: UniformNoise(float("nan"), ALL6),
+        lambda net: UniformNoise([0.1, 0.2], ALL6),
+        lambda net: FGST(net, -1.0, ALL6),
+        lambda net: PGD(net, 0.1, ALL6, steps=0),
+        lambda net: direct([]),
+        lambda net: direct([1, 1]),
+        lambda net: direct([7]),
+        lambda net: make_perturbation("gaussian", 0.1, ALL6, net=net),
+        lambda net: make_perturbation("fgst", 0.1, ALL6),
+        lambda net: make_perturbation("none", 0.1, ALL6),
+        lambda net: make_perturbation("uniform", -0.1, ALL6),
     ],
 )
 def test_bad_parameters_raise_value_error(make) -> None:
@@ -166,17 +192,22 @@ def test_bad_parameters_raise_value_error(make) -> None:
 def test_bad_observations_raise_value_error() -> None:
     net = random_net(0)
     with pytest.raises(ValueError, match="NaN"):
-        FGST(net, 0.1)(np.full((2, 6), np.nan, dtype=np.float32))
-    with pytest.raises(ValueError, match="out of range"):
-        UniformNoise(0.1, mask=[7])(np.zeros((2, 6)))
+        FGST(net, 0.1, ALL6)(np.full((2, 6), np.nan, dtype=np.float32))
     with pytest.raises(ValueError, match="shape"):
-        UniformNoise(0.1)(np.zeros((2, 3, 6)))
+        UniformNoise(0.1, direct([1], 7))(np.zeros((2, 6)))
+    with pytest.raises(ValueError, match="shape"):
+        UniformNoise(0.1, ALL6)(np.zeros((2, 3, 6)))
     with pytest.raises(TypeError):
-        FGST(nn.Linear(3, 3), 0.1)
+        FGST(nn.Linear(3, 3), 0.1, ALL6)
+    with pytest.raises(TypeError, match="Sensor"):
+        UniformNoise(0.1, [4, 5])
+    with pytest.raises(TypeError):
+        UniformNoise("0.1", ALL6)
 
 
 def test_wrapper_keeps_true_state_and_reports_both() -> None:
-    env = PerturbedObservation(gymnasium.make("CartPole-v1"), UniformNoise(0.1, seed=0))
+    env = PerturbedObservation(gymnasium.make("CartPole-v1"),
+                               UniformNoise(0.1, CARTPOLE_SENSOR, seed=0))
     observed, info = env.reset(seed=3)
     np.testing.assert_allclose(info["true_obs"], env.unwrapped.state, atol=1e-6)
     assert np.abs(observed - info["true_obs"]).max() <= 0.1
@@ -184,34 +215,101 @@ def test_wrapper_keeps_true_state_and_reports_both() -> None:
     observed, _, _, _, info = env.step(0)
     np.testing.assert_allclose(info["true_obs"], env.unwrapped.state, atol=1e-6)
     np.testing.assert_array_equal(info["observed_obs"], observed)
-    again, _ = env.reset(seed=3)  # reset(seed) restarts the noise too
+    again, info = env.reset(seed=3)  # reset(seed) restarts the noise too: episode key (3, 0)
+    first_noise = again - info["true_obs"]
     first, _ = PerturbedObservation(gymnasium.make("CartPole-v1"),
-                                    UniformNoise(0.1, seed=0)).reset(seed=3)
+                                    UniformNoise(0.1, CARTPOLE_SENSOR, seed=0)).reset(seed=3)
     np.testing.assert_array_equal(again, first)
+    later, info = env.reset()  # the next episode key, (3, 1): other noise
+    later_noise = later - info["true_obs"]
+    assert not np.allclose(later_noise, first_noise)
+    replay, info = env.reset(seed=5, options={"episode_key": (3, 1)})
+    np.testing.assert_allclose(replay - info["true_obs"], later_noise, atol=1e-6)
 
 
-def test_batched_wrapper_on_vector_cartpole() -> None:
-    net = random_net(0, n=4, hidden=8, actions=2)
-    env = PerturbedBatch(CartPoleVectorEnv(num_envs=16), FGST(net, 0.05))
-    observed = env.reset(seed=0)
-    np.testing.assert_allclose(np.abs(observed - env.true_obs), 0.05, atol=1e-6)
-    observed, reward, terminated, truncated, info = env.step(np.zeros(16, dtype=np.int64))
-    np.testing.assert_allclose(info["true_obs"], env.env.state.T, atol=1e-6)
-    np.testing.assert_array_equal(info["observed_obs"], observed)
-    assert env.num_envs == 16  # attributes pass through
+# ---------------------------------------------------------------- the sensed-position model
+def _mid_episode_obs(n: int = 200) -> np.ndarray:
+    """True observations of the paper's cases a few steps in (the other agent has moved)."""
+    env = BatchedCollisionAvoidance(paper_cases(1, n), "noncoop")
+    obs = env.reset()
+    for _ in range(4):
+        obs, *_ = env.step(np.full(n, 5))
+    return obs
 
 
-def test_batched_wrapper_on_collision_avoidance() -> None:
-    from carrl.envs import OTHER_POSITION, BatchedCollisionAvoidance, test_cases
+def _ca_net(seed: int = 0) -> nn.Sequential:
+    return random_net(seed, n=11, hidden=32, actions=11)
 
-    env = PerturbedBatch(BatchedCollisionAvoidance(test_cases(8, 0), "noncoop"),
-                         UniformNoise(0.3, OTHER_POSITION, seed=1))
-    observed = env.reset()
-    delta = observed - env.true_obs
-    assert (np.abs(delta[:, list(OTHER_POSITION)]) > 0).all()
-    assert (np.delete(delta, list(OTHER_POSITION), axis=1) == 0).all()
-    for _ in range(3):
-        observed, reward, terminated, truncated, info = env.step(np.full(8, 5))
-        np.testing.assert_array_equal(info["observed_obs"], observed)
-        assert np.abs(info["observed_obs"] - info["true_obs"]).max() <= 0.3 + 1e-6
-    assert env.active.shape == (8,)  # the batched env's attributes pass through
+
+@pytest.mark.parametrize("kind", ["uniform", "fgst", "pgd"])
+def test_sensed_position_moves_the_position_and_the_gap_follows(kind: str) -> None:
+    obs = _mid_episode_obs()
+    net = _ca_net()
+    pert = make_perturbation(kind, 0.3, SENSED_POSITION, net=net, pgd_steps=5)
+    seen = pert(obs)
+    unchanged = [i for i in range(11) if i not in (4, 5, 10)]
+    np.testing.assert_array_equal(seen[:, unchanged], obs[:, unchanged])
+    assert np.abs(seen[:, 4:6] - obs[:, 4:6]).max() <= 0.3 + 1e-6
+    assert (seen[:, 4:6] != obs[:, 4:6]).any()
+    # The gap is the moved position's (exact up to float32 rounding of the true observation).
+    gap_from_position = np.hypot(seen[:, 4], seen[:, 5]) - seen[:, 9]
+    true_residual = np.abs(obs[:, 10] - (np.hypot(obs[:, 4], obs[:, 5]) - obs[:, 9])).max()
+    assert np.abs(seen[:, 10] - gap_from_position).max() <= true_residual + 1e-6
+
+
+@settings(max_examples=50, deadline=None)
+@given(seed=st.integers(0, 2**16), e_par=st.floats(0.0, 1.0), e_orth=st.floats(0.0, 1.0),
+       p=st.sampled_from([1.0, 2.0, float("inf")]))
+def test_carrl_ball_covers_every_sensed_observation(seed, e_par, e_orth, p) -> None:
+    """Every error with ||delta / eps||_p <= 1 leaves the true obs inside CARRL's ball."""
+    obs = _OBS[:64]
+    rng = np.random.default_rng(seed)
+    eps = np.array([e_par, e_orth])
+    u = rng.uniform(-1, 1, size=(64, 2))
+    if p != float("inf"):
+        u /= np.maximum(np.linalg.norm(u, ord=p, axis=1, keepdims=True), 1e-12)
+        u *= rng.uniform(0, 1, size=(64, 1))
+    seen = SENSED_POSITION.observe_np(obs, u * eps)
+    radius = SENSED_POSITION.radius(seen, eps, p)
+    assert Ball(seen, radius, p).contains(obs).all()
+
+
+_OBS = _mid_episode_obs(128)
+
+
+@pytest.mark.parametrize("attack", [FGST, PGD])
+def test_attacks_stay_inside_carrl_box(attack) -> None:
+    obs = _OBS
+    seen = attack(_ca_net(1), 0.25, SENSED_POSITION)(obs)
+    assert Ball(seen, SENSED_POSITION.radius(seen, 0.25, float("inf"))).contains(obs).all()
+
+
+def test_fgst_through_the_gap_is_stronger_than_fgst_ignoring_it() -> None:
+    """The attack's sign is the total derivative's: on the first-order model of the loss it is
+    the best corner of the box; on the real loss it is lower on average than the sign that
+    treats the gap as fixed."""
+    net = _ca_net(2)
+    obs = _OBS
+    s0 = torch.as_tensor(obs)
+    with torch.no_grad():
+        target = net(s0).argmin(1)
+
+    def loss(o: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            logits = net(torch.as_tensor(o))
+            return nn.functional.cross_entropy(logits, target, reduction="none").numpy()
+
+    x = s0.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(nn.functional.cross_entropy(net(x), target, reduction="sum"), x)
+    naive_delta = -0.2 * np.sign(g[:, 4:6].numpy())
+    naive = SENSED_POSITION.observe_np(obs, naive_delta)
+    fgst = FGST(net, 0.2, SENSED_POSITION)
+    full_delta = fgst.errors(obs)
+    # First order: d loss = grad_delta . delta, minimised over the box by -eps * sign(grad).
+    zero = torch.zeros(len(obs), 2, dtype=s0.dtype, requires_grad=True)
+    total = nn.functional.cross_entropy(net(SENSED_POSITION.observe(s0, zero)), target,
+                                        reduction="sum")
+    (g_delta,) = torch.autograd.grad(total, zero)
+    first_order = (g_delta.numpy() * full_delta).sum(1)
+    assert (first_order <= (g_delta.numpy() * naive_delta).sum(1) + 1e-7).all()
+    assert loss(SENSED_POSITION.observe_np(obs, full_delta)).mean() < loss(naive).mean()

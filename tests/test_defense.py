@@ -13,7 +13,10 @@ from stable_baselines3.common.monitor import Monitor
 from torch import nn
 
 from carrl.bounds import q_bounds
-from carrl.defense import CARRLPolicy, certified_actions, eps_vector
+from carrl.defense import CARRLPolicy, certified_actions
+from carrl.envs import SENSED_POSITION, paper_cases
+from carrl.envs.cartpole import CartPoleBatch
+from carrl.episodes import run_episodes
 
 torch.set_num_threads(1)
 
@@ -81,7 +84,7 @@ def test_certified_actions_are_unbeatable_inside_the_ball() -> None:
     net = random_net(1)
     rng = np.random.default_rng(1)
     obs = rng.normal(size=(64, 6)).astype(np.float32)
-    eps = eps_vector(0.05, 6, mask=[0, 2, 4])
+    eps = np.array([0.05, 0, 0.05, 0, 0.05, 0], dtype=np.float32)
     policy = CARRLPolicy(net, eps=eps, method="crown")
     actions, _ = policy.predict(obs)
     cert = policy.certified
@@ -106,27 +109,58 @@ def test_per_row_eps_mixes_nominal_and_robust_rows() -> None:
     with torch.no_grad():
         nominal = net(torch.as_tensor(obs)).argmax(dim=1).numpy()
     np.testing.assert_array_equal(d.actions[:20], nominal[:20])
-    robust = q_bounds(net, obs[20:], eps_rows[20:]).lower.argmax(dim=1).numpy()
+    robust = q_bounds(net, obs[20:], eps_rows[20:], method="fast-lin").lower.argmax(dim=1).numpy()
     np.testing.assert_array_equal(d.actions[20:], robust)
     assert (d.actions[20:] != nominal[20:]).any()  # eps = 0.5 changes some decisions
 
 
 @pytest.mark.parametrize("method", ["ibp", "fast-lin", "crown"])
-def test_methods_and_sb3_evaluate_policy(method: str) -> None:
+def test_sb3_evaluate_policy_agrees_with_the_episode_runner(method: str) -> None:
+    """SB3's evaluate_policy with CARRL's predict plays the same episodes as our batched runner."""
     model = tiny_dqn(1)
     policy = CARRLPolicy(model, eps=0.05, method=method)
-    env = Monitor(gymnasium.make("CartPole-v1", max_episode_steps=50))
-    mean, std = evaluate_policy(policy, env, n_eval_episodes=2, deterministic=True)
-    assert 1 <= mean <= 50
+    env = Monitor(gymnasium.make("CartPole-v1", max_episode_steps=200))
+    starts = []
+    rewards = []
+    for episode in range(3):
+        env.reset(seed=100 + episode)
+        starts.append(np.array(env.unwrapped.state, dtype=np.float64))
+        reward, _ = evaluate_policy(policy, _Replay(env, 100 + episode), n_eval_episodes=1)
+        rewards.append(reward)
+    batched = run_episodes(CartPoleBatch(np.stack(starts)), policy)
+    np.testing.assert_array_equal(batched.reward, rewards)
 
 
-def test_eps_vector() -> None:
-    np.testing.assert_array_equal(eps_vector(0.1, 4, mask=[1, 2]), np.float32([0, 0.1, 0.1, 0]))
-    np.testing.assert_array_equal(eps_vector(0.2, 3), np.float32([0.2, 0.2, 0.2]))
-    with pytest.raises(ValueError):
-        eps_vector(-0.1, 3)
-    with pytest.raises(ValueError):
-        eps_vector(0.1, 3, mask=[5])
+class _Replay(gymnasium.Wrapper):
+    """Resets with a fixed seed, so evaluate_policy plays a known episode."""
+
+    def __init__(self, env: gymnasium.Env, seed: int) -> None:
+        super().__init__(env)
+        self._seed = seed
+
+    def reset(self, **kwargs):
+        return self.env.reset(seed=self._seed)
+
+
+def test_sensor_radius_is_the_ball_carrl_bounds() -> None:
+    """With a sensor, eps is metres of position error; the ball covers the gap too."""
+    net = random_net(3, n=11, actions=11)
+    cases = paper_cases(0, 8)
+    obs = np.zeros((8, 11), dtype=np.float32)
+    obs[:, 4:6] = cases[:, 1, 0:2] - cases[:, 0, 0:2]
+    obs[:, 9] = cases[:, 0, 5] + cases[:, 1, 5]
+    obs[:, 10] = np.hypot(obs[:, 4], obs[:, 5]) - obs[:, 9]
+    policy = CARRLPolicy(net, eps=0.2, sensor=SENSED_POSITION, method="crown")
+    radius = policy.radius(obs)
+    expected = np.zeros((8, 11))
+    expected[:, [4, 5]] = 0.2
+    expected[:, 10] = np.hypot(0.2, 0.2)
+    np.testing.assert_allclose(radius, expected)
+    d = policy.decide(obs)
+    ref = q_bounds(net, obs, radius, method="crown")
+    np.testing.assert_allclose(d.lower.numpy(), ref.lower.numpy(), rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="inputs"):
+        CARRLPolicy(random_net(0), 0.1, sensor=SENSED_POSITION)
 
 
 @pytest.mark.parametrize(
@@ -137,6 +171,12 @@ def test_eps_vector() -> None:
 def test_bad_arguments_raise_value_error(kwargs) -> None:
     with pytest.raises(ValueError):
         CARRLPolicy(random_net(0), **kwargs)
+
+
+@pytest.mark.parametrize("eps", ["0.1", None, True])
+def test_non_numeric_eps_raises_type_error(eps) -> None:
+    with pytest.raises(TypeError):
+        CARRLPolicy(random_net(0), eps)
 
 
 def test_bad_observations_raise() -> None:

@@ -27,7 +27,7 @@ from carrl.envs import (
     test_cases,
 )
 from carrl.envs.dynamics import State, initial_state
-from carrl.envs.opponents import ORCA
+from carrl.envs.opponent_policies import ORCA
 
 HEAD_ON = [[-3.0, 0.0, 3.0, 0.0, 1.0, 0.5], [3.0, 0.0, -3.0, 0.0, 1.0, 0.5]]
 STRAIGHT = 5

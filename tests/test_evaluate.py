@@ -1,20 +1,28 @@
-"""Tests of carrl.evaluate: sweeps (reproducible, cached, cross-checked), summaries, rollouts."""
+"""Tests of carrl.evaluate: sweeps (replayed episode by episode), caching, parallel blocks."""
 
 from __future__ import annotations
 
+import json
+import os
+import warnings
+
 import gymnasium
+import joblib
 import numpy as np
 import pandas as pd
 import pytest
 import torch
+from dask.distributed import Client, LocalCluster
 from stable_baselines3 import DQN
 from torch import nn
 
 import carrl
 import carrl.evaluate as ev
-from carrl.attacks import UniformNoise
-from carrl.defense import CARRLPolicy, eps_vector
-from carrl.envs import OTHER_POSITION, SENSED_POSITION, test_cases
+from carrl.attacks import PerturbedObservation, make_perturbation
+from carrl.defense import CARRLPolicy
+from carrl.envs import MIXED_CYCLE, SENSED_POSITION, blocked_goal, paper_cases
+from carrl.envs.cartpole import initial_states
+from carrl.evaluate import SweepConfig, sweep
 
 torch.set_num_threads(1)
 CA = "carrl/CollisionAvoidance-v0"
@@ -33,130 +41,190 @@ def tiny_cartpole() -> DQN:
                device="cpu")
 
 
-def run(net, tmp_path, **kw) -> pd.DataFrame:
-    args = dict(eps_values=[0.0, 1.0], perturbations={"uniform": [0.3]}, seeds=(0, 1),
-                episodes_per_seed=6, opponent="noncoop", cache_dir=tmp_path, progress=False)
+def config(net, **kw) -> SweepConfig:
+    args = dict(eps=(0.0, 1.0), perturbations={"uniform": [0.3]}, seeds=(0, 1), episodes=6,
+                env={"opponent": "noncoop"})
     args.update(kw)
-    return ev.sweep(net, CA, **args)
+    return SweepConfig(net, **args)
 
 
 def test_sweep_columns_reproducible_and_common_random_numbers(tmp_path) -> None:
     net = ca_net()
-    df = run(net, tmp_path, cache=False)
+    df = sweep(config(net), cache=False, progress=False)
     assert list(df.columns) == list(ev.COLUMNS) and len(df) == 2 * 2 * 6
-    again = run(net, tmp_path, cache=False)
-    pd.testing.assert_frame_equal(df, again)
+    pd.testing.assert_frame_equal(df, sweep(config(net), cache=False, progress=False))
     # eps = 0 rows do not depend on which other eps values share the batch (CRN).
-    alone = run(net, tmp_path, cache=False, eps_values=[0.0])
+    alone = sweep(config(net, eps=(0.0,)), cache=False, progress=False)
     pd.testing.assert_frame_equal(df[df.eps == 0].reset_index(drop=True), alone)
     assert (df.groupby("eps").size() == 12).all()
-    assert set(df.opponent) == {"noncoop"}
+    assert set(df.opponent) == {"noncoop"} and not df.blocked.any()
     assert df.reward.isin([-0.25, 0.0, 1.0]).all()
     outcome = df.collided.astype(int) + df.reached_goal.astype(int) + df.timed_out.astype(int)
     assert (outcome == 1).all()  # every episode ends in exactly one way
-    assert df.certified_rate.between(0, 1).all()
     assert (df[df.eps == 0].certified_rate == 1).all()
     assert (df[df.eps == 1.0].certified_rate < 1).any()
 
 
-def test_sweep_matches_single_env_replay(tmp_path) -> None:
-    """eps = 0 rows = the gymnasium env + wrapper + DQN argmax, one observation at a time."""
-    net = ca_net(1)
-    df = run(net, tmp_path, cache=False, eps_values=[0.0], seeds=(3,))
-    cases = test_cases(6, 3)
-    noise = UniformNoise(0.3, SENSED_POSITION, seed=(3, 1))  # the sweep's default target
-    results = {}
-    # Step all six episodes in lockstep so the noise stream is consumed as in the sweep.
-    envs = [gymnasium.make(CA, opponent="noncoop") for _ in range(6)]
-    obs = [e.reset(options={"agents": cases[j]})[0] for j, e in enumerate(envs)]
-    totals, steps, done = np.zeros(6), np.zeros(6, int), np.zeros(6, bool)
-    while not done.all():
-        offsets = noise.draw(6, 11)
-        for j, e in enumerate(envs):
-            if done[j]:
-                continue
-            seen = noise.apply(obs[j][None], offsets[j:j + 1])
-            with torch.no_grad():
-                action = int(net(torch.as_tensor(seen)).argmax())
-            obs[j], r, term, trunc, info = e.step(action)
-            totals[j] += r
-            steps[j] += 1
-            if term or trunc:
-                done[j] = True
-                results[j] = (info["collided"], info["reached_goal"], info["timed_out"])
-    np.testing.assert_allclose(df.reward, totals)
-    np.testing.assert_array_equal(df.steps, steps)
-    np.testing.assert_array_equal(df.collided, [results[j][0] for j in range(6)])
-    np.testing.assert_array_equal(df.reached_goal, [results[j][1] for j in range(6)])
+def _replay(net, cfg: SweepConfig, row: pd.Series) -> tuple[float, int, bool, bool]:
+    """One sweep row, replayed with the single gymnasium env, the wrapper and the policy."""
+    opts = cfg.options
+    case = paper_cases(int(row.seed), int(row.episode) + 1)[int(row.episode)]
+    kind, magnitude = row.perturbation, float(row.magnitude)
+    pert = make_perturbation(kind, magnitude, SENSED_POSITION, net=net, seed=0,
+                             pgd_steps=cfg.pgd_steps)
+    env = PerturbedObservation(
+        gymnasium.make(CA, opponent=row.opponent, time_ratio=opts["time_ratio"],
+                       orca_time_horizon=opts["orca_time_horizon"]), pert)
+    policy = CARRLPolicy(net, float(row.eps), sensor=SENSED_POSITION, method=cfg.method)
+    obs, _ = env.reset(options={"agents": case, "episode_key": (int(row.seed),
+                                                                int(row.episode))})
+    total, steps, done, info = 0.0, 0, False, {}
+    while not done:
+        action, _ = policy.predict(obs)
+        obs, reward, terminated, truncated, info = env.step(action)
+        total += reward
+        steps += 1
+        done = terminated or truncated
+    return total, steps, info["collided"], info["reached_goal"]
+
+
+@pytest.mark.parametrize("kind, magnitude", [("uniform", 0.4), ("fgst", 0.3), ("pgd", 0.3)])
+def test_sweep_rows_replay_with_the_single_env(kind: str, magnitude: float) -> None:
+    """Every row (eps > 0 included) equals the gymnasium env + PerturbedObservation +
+    CARRLPolicy with the same perturbation, on the paper's cases and the opponent cycle."""
+    net = carrl.train.load_model("collision-avoidance")
+    cfg = SweepConfig(net, eps=(0.0, 0.15), perturbations={kind: [magnitude]}, seeds=(2,),
+                      episodes=8, pgd_steps=3)
+    df = sweep(cfg, cache=False, progress=False)
+    assert df.opponent.tolist() == [MIXED_CYCLE[e % 4] for e in df.episode]
+    for row in df.itertuples():
+        reward, steps, collided, reached = _replay(net, cfg, row)
+        assert (row.reward, row.steps, row.collided, row.reached_goal) == (
+            reward, steps, collided, reached), row
+    # The perturbation matters for this network: without it some episodes go otherwise.
+    clean = sweep(cfg.replace(perturbations={"none": [0.0]}), cache=False, progress=False)
+    assert (clean.steps.to_numpy() != df.steps.to_numpy()).any()
+
+
+def test_paper_cases_order_opponents_and_blocked_flag() -> None:
+    cfg = SweepConfig(ca_net(), eps=(0.0,), seeds=(1,), episodes=40)
+    df = sweep(cfg, cache=False, progress=False)
+    cases = paper_cases(1, 40)
+    assert df.episode.tolist() == list(range(40))
+    assert df.opponent.tolist() == [MIXED_CYCLE[i % len(MIXED_CYCLE)] for i in range(40)]
+    expected = blocked_goal(cases) & (df.opponent == "static").to_numpy()
+    np.testing.assert_array_equal(df.blocked, expected)
+    assert df.blocked.any()
+    # A blocked static case cannot be won: the goal is inside the obstacle's reach.
+    assert not df[df.blocked].reached_goal.any()
 
 
 def test_cache_hits_misses_and_refresh(tmp_path, monkeypatch) -> None:
     net = ca_net()
-    first = run(net, tmp_path)
-    config, _ = ev.sweep_config(net, CA, [0.0, 1.0], {"uniform": [0.3]}, (0, 1), 6,
-                                opponent="noncoop")
-    path = ev.cache_path(config, tmp_path)
-    assert path.is_file() and path.with_suffix(".json").is_file()
-    assert not list(tmp_path.glob("*.tmp"))
+    first = sweep(config(net), cache_folder=tmp_path)
+    files = sorted(p.suffix for p in tmp_path.iterdir())
+    assert files == [".json", ".parquet"]
 
     def no_compute(*args, **kwargs):
         raise AssertionError("recomputed although the cache should hit")
 
     monkeypatch.setattr(ev, "_run_block", no_compute)
-    pd.testing.assert_frame_equal(run(net, tmp_path), first)  # hit
-    for changed in ({"eps_values": [0.0, 0.3]}, {"episodes_per_seed": 5},
-                    {"perturbations": {"uniform": [0.31]}}, {"method": "ibp"},
-                    {"perturbed": OTHER_POSITION}, {"refresh": True}):
+    pd.testing.assert_frame_equal(sweep(config(net), cache_folder=tmp_path), first)  # hit
+    for changed in ({"eps": (0.0, 0.3)}, {"episodes": 5}, {"perturbations": {"uniform": [0.31]}},
+                    {"method": "ibp"}, {"sensor": "position-only"},
+                    {"env": {"opponent": "noncoop", "orca_time_horizon": 2.0}}):
         with pytest.raises(AssertionError, match="recomputed"):
-            run(net, tmp_path, **changed)
+            sweep(config(net, **changed), cache_folder=tmp_path)
+    with pytest.raises(AssertionError, match="recomputed"):
+        sweep(config(net), cache_folder=tmp_path, refresh=True)
     other = ca_net()
     with torch.no_grad():
         other[0].bias[0] += 1e-3  # a changed weight is a changed model
     with pytest.raises(AssertionError, match="recomputed"):
-        run(other, tmp_path)
+        sweep(config(other), cache_folder=tmp_path)
 
 
-def test_cache_key_includes_model_file_hash(tmp_path, tiny_cartpole) -> None:
-    path = tmp_path / "m.zip"
-    tiny_cartpole.save(path)
-    config, _ = ev.sweep_config(path, ev.CARTPOLE_ENV, [0.0], {"none": [0]}, (0,), 1)
-    assert config["model_file_sha256"] is not None and config["model_weights_sha256"]
-    config2, _ = ev.sweep_config(tiny_cartpole, ev.CARTPOLE_ENV, [0.0], {"none": [0]}, (0,), 1)
-    assert config2["model_file_sha256"] is None
-    assert config2["model_weights_sha256"] == config["model_weights_sha256"]
-    assert ev.cache_path(config, tmp_path) != ev.cache_path(config2, tmp_path)
+def test_cache_key_covers_code_and_data(tmp_path, monkeypatch) -> None:
+    """A change of the package source or of a data file the domain uses is a cache miss."""
+    net = ca_net()
+    key = ev.cache_key(config(net), net)
+    assert set(key["data_sha256"]) == {"carrl_paper_test_cases.npz", "ga3c_cadrl.npz"}
+    monkeypatch.setattr(ev, "source_digest", lambda: "0" * 64)
+    assert ev.cache_path(ev.cache_key(config(net), net)) != ev.cache_path(key)
+    monkeypatch.undo()
+    real = ev.sha256_file
+    monkeypatch.setattr(ev, "sha256_file", lambda p: "f" * 64 if p.name.startswith("ga3c")
+                        else real(p))
+    assert ev.cache_path(ev.cache_key(config(net), net)) != ev.cache_path(key)
 
 
-def test_cartpole_sweep_matches_gymnasium(tmp_path, tiny_cartpole) -> None:
-    df = ev.sweep(tiny_cartpole, ev.CARTPOLE_ENV, [0.0, 0.05], {"none": [0], "uniform": [0.25],
-                  "fgst": [0.1]}, seeds=(0,), episodes_per_seed=4, cache=False, progress=False)
+def test_corrupt_cache_is_recomputed_with_a_warning(tmp_path) -> None:
+    net = ca_net()
+    first = sweep(config(net), cache_folder=tmp_path)
+    parquet = next(tmp_path.glob("*.parquet"))
+    parquet.write_bytes(parquet.read_bytes()[:100])  # truncated
+    with pytest.warns(UserWarning, match="recomputed"):
+        again = sweep(config(net), cache_folder=tmp_path)
+    pd.testing.assert_frame_equal(again, first)
+    sidecar = parquet.with_suffix(".json")
+    meta = json.loads(sidecar.read_text())
+    first.iloc[:5].to_parquet(parquet, index=False)  # a parquet that disagrees with its sidecar
+    meta["parquet_sha256"] = ev.sha256_file(parquet)
+    sidecar.write_text(json.dumps(meta))
+    with pytest.warns(UserWarning, match="rows or columns"):
+        pd.testing.assert_frame_equal(sweep(config(net), cache_folder=tmp_path), first)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sweep(config(net), cache_folder=tmp_path)  # repaired: a clean hit
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes everywhere")
+def test_unwritable_cache_fails_before_computing(tmp_path, monkeypatch) -> None:
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    monkeypatch.setattr(ev, "_run_block", lambda *a, **k: pytest.fail("computed first"))
+    with pytest.raises(PermissionError, match="CARRL_CACHE_DIR"):
+        sweep(config(ca_net()), cache_folder=locked / "sweeps")
+
+
+def test_unwritable_cache_fails_before_computing_even_as_root(tmp_path, monkeypatch) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    monkeypatch.setattr(ev, "_run_block", lambda *a, **k: pytest.fail("computed first"))
+    with pytest.raises(PermissionError, match="cannot write"):
+        sweep(config(ca_net()), cache_folder=blocker / "sweeps")
+
+
+def test_parallel_blocks_give_identical_rows() -> None:
+    cfg = config(ca_net(3), perturbations={"uniform": [0.3], "fgst": [0.2]}, seeds=(0, 1, 2))
+    one = sweep(cfg, cache=False, progress=False)
+    two = sweep(cfg, cache=False, progress=False, n_jobs=2)
+    pd.testing.assert_frame_equal(one, two)
+
+
+def test_cartpole_sweep_matches_gymnasium(tiny_cartpole) -> None:
+    cfg = SweepConfig(tiny_cartpole, "cartpole", eps=(0.0, 0.05),
+                      perturbations={"none": [0], "uniform": [0.25], "fgst": [0.1]},
+                      seeds=(0,), episodes=4)
+    df = sweep(cfg, cache=False, progress=False)
     assert len(df) == 3 * 2 * 4 and set(df.opponent) == {"none"}
     np.testing.assert_array_equal(df.reward, df.steps)
-    assert df.steps.between(1, 200).all()
     np.testing.assert_array_equal(df.reached_goal, df.steps == 200)
     np.testing.assert_array_equal(df.collided, df.steps < 200)
-    # Nominal, unperturbed rows replayed on gymnasium's own CartPole-v1 (200-step limit).
-    init = np.random.default_rng(0).uniform(-0.05, 0.05, size=(4, 4))
+    init = initial_states(0, range(4))
     nominal = df[(df.perturbation == "none") & (df.eps == 0)]
-    for j in range(4):
+    for j in range(4):  # replayed on gymnasium's own CartPole-v1 with the 200-step limit
         env = gymnasium.make("CartPole-v1", max_episode_steps=200)
         env.reset(seed=0)
         env.unwrapped.state = init[j].copy()
         obs, total, done = init[j].astype(np.float32), 0.0, False
         while not done:
             action, _ = tiny_cartpole.predict(obs, deterministic=True)
-            obs, r, term, trunc, _ = env.step(int(action))
-            total += r
+            obs, reward, term, trunc, _ = env.step(int(action))
+            total += reward
             done = term or trunc
         assert nominal.reward.iloc[j] == total
-
-
-def test_pgd_and_mixed_opponents(tmp_path) -> None:
-    df = ev.sweep(ca_net(), CA, [0.0, 0.1], {"pgd": [0.2], "fgst": [0.2]}, seeds=(0,),
-                  episodes_per_seed=len(carrl.envs.MIXED_CYCLE), cache=False, progress=False,
-                  pgd_steps=3)
-    per_episode = df[(df.eps == 0) & (df.perturbation == "pgd")].opponent.tolist()
-    assert per_episode == list(carrl.envs.MIXED_CYCLE)
 
 
 @pytest.mark.parametrize(
@@ -167,35 +235,62 @@ def test_pgd_and_mixed_opponents(tmp_path) -> None:
         {"perturbations": {"none": [0.1]}},
         {"perturbations": {}},
         {"perturbations": {"uniform": []}},
-        {"eps_values": []},
-        {"eps_values": [-0.1]},
-        {"eps_values": [0.1, 0.1]},
+        {"perturbations": [("uniform", 0.1), ("uniform", 0.1)]},
+        {"eps": ()},
+        {"eps": (-0.1,)},
+        {"eps": (0.1, 0.1)},
         {"seeds": ()},
-        {"episodes_per_seed": 0},
-        {"opponent": "kind"},
+        {"seeds": (-1,)},
+        {"episodes": 0},
+        {"env": {"opponent": "kind"}},
+        {"env": {"cases": "mine"}},
+        {"env": {"opponents": "orca"}},
         {"method": "alpha-crown"},
-        {"perturbed": [11]},
-        {"perturbed": []},
-        {"perturbed": ["x"]},
+        {"sensor": "magic"},
+        {"domain": "pendulum"},
+        {"eps_scale": (1.0,)},
+        {"p": 3},
     ],
 )
-def test_bad_input_raises_value_error(tmp_path, kwargs) -> None:
+def test_bad_config_raises_value_error(kwargs) -> None:
     with pytest.raises(ValueError):
-        run(ca_net(), tmp_path, **kwargs)
+        config(ca_net(), **kwargs)
 
 
-def test_bad_env_and_mismatched_network(tmp_path, tiny_cartpole) -> None:
-    with pytest.raises(ValueError, match="env_id"):
-        ev.sweep(ca_net(), "Pendulum-v1", [0.0], {"none": [0]}, cache=False)
+@pytest.mark.parametrize("kwargs", [{"eps": ("0.1",)}, {"eps": (True,)}, {"p": "inf"}])
+def test_non_numeric_config_raises_type_error(kwargs) -> None:
+    with pytest.raises(TypeError):
+        config(ca_net(), **kwargs)
+
+
+def test_mismatched_network_and_missing_model(tiny_cartpole, tmp_path) -> None:
     with pytest.raises(ValueError, match="inputs"):
-        ev.sweep(tiny_cartpole, CA, [0.0], {"none": [0]}, cache=False)
+        sweep(SweepConfig(tiny_cartpole, eps=(0.0,)), cache=False)
+    with pytest.raises(FileNotFoundError):
+        SweepConfig(tmp_path / "missing.zip")
+    with pytest.raises(TypeError, match="SweepConfig"):
+        sweep(ca_net())
 
 
-def test_progress_bar_only_when_asked(tmp_path, capsys) -> None:
-    run(ca_net(), tmp_path, cache=False, progress=False, episodes_per_seed=2)
+def test_paper_cases_bound_the_grid() -> None:
+    with pytest.raises(ValueError, match="paper"):
+        sweep(config(ca_net(), seeds=(5,), env={}), cache=False)
+
+
+def test_progress_bar_only_when_asked(capsys) -> None:
+    sweep(config(ca_net(), episodes=2), cache=False, progress=False)
     assert capsys.readouterr().err == ""
-    run(ca_net(), tmp_path, cache=False, progress=True, episodes_per_seed=2)
+    sweep(config(ca_net(), episodes=2), cache=False, progress=True)
     assert "sweep" in capsys.readouterr().err
+
+
+def test_vector_eps_scales_each_error_component() -> None:
+    net = ca_net(4)
+    scaled = sweep(config(net, eps=(0.5,), eps_scale=(1.0, 0.0)), cache=False)
+    assert (scaled.certified_rate < 1).any()  # the ball still moves along p_par
+    zero = sweep(config(net, eps=(0.5,), eps_scale=(0.0, 0.0)), cache=False)
+    nominal = sweep(config(net, eps=(0.0,)), cache=False)
+    pd.testing.assert_frame_equal(zero.drop(columns="eps"), nominal.drop(columns="eps"))
 
 
 def synthetic() -> pd.DataFrame:
@@ -205,8 +300,9 @@ def synthetic() -> pd.DataFrame:
         for eps in (0.0, 0.1, 0.2, 0.3):
             best = 1.0 - abs(eps - mag)  # reward peaks at eps = magnitude
             for k in range(400):
-                rows.append({"env": CA, "opponent": "noncoop", "perturbation": "fgst",
-                             "magnitude": mag, "eps": eps, "seed": k // 100, "episode": k % 100,
+                rows.append({"domain": "collision-avoidance", "opponent": "noncoop",
+                             "perturbation": "fgst", "magnitude": mag, "eps": eps,
+                             "seed": k // 100, "episode": k % 100,
                              "reward": float(rng.random() < best), "collided": False,
                              "reached_goal": True, "timed_out": False, "steps": 10,
                              "certified_rate": 0.5})
@@ -235,31 +331,13 @@ def test_best_eps_tracks_the_magnitude() -> None:
     assert (b.best_eps_lo <= b.best_eps).all() and (b.best_eps <= b.best_eps_hi).all()
 
 
-def test_rollout_records_every_step() -> None:
-    cases = test_cases(3, 5)
-    net = ca_net()
-    policy = CARRLPolicy(net, eps_vector(0.1, 11, OTHER_POSITION))
-    tr = ev.rollout(policy, cases, "noncoop", UniformNoise(0.2, OTHER_POSITION), seed=1)
-    T = tr.actions.shape[0]
-    assert tr.positions.shape == (T + 1, 3, 2, 2) and tr.q_lower.shape == (T, 3, 11)
-    assert T == tr.steps.max() and (tr.active.sum(axis=0) == tr.steps).all()
-    np.testing.assert_allclose(tr.positions[0], cases[:, :, :2])
-    assert (tr.q_lower <= tr.q_upper + 1e-6).all()
-    noise = np.abs(tr.observed_obs - tr.true_obs)
-    assert noise[..., list(OTHER_POSITION)].max() <= 0.2 + 1e-6
-    assert (np.delete(noise, list(OTHER_POSITION), axis=-1) == 0).all()
-    again = ev.rollout(policy, cases, "noncoop", UniformNoise(0.2, OTHER_POSITION), seed=1)
-    np.testing.assert_array_equal(tr.actions, again.actions)
-    clean = ev.rollout(net_policy := CARRLPolicy(net), cases, "noncoop")
-    # Without perturbation the observed position in the world frame is the true one.
-    for t in range(clean.actions.shape[0]):
-        live = clean.active[t]
-        np.testing.assert_allclose(clean.observed_other[t, live], clean.positions[t, live, 1],
-                                   atol=1e-5)
-    np.testing.assert_allclose(clean.q_lower, clean.q_values, atol=1e-6)
-    assert net_policy.eps.max() == 0
-    episodes = tr.episodes()
-    assert len(episodes) == 3 and episodes[0].positions.shape == (tr.steps[0] + 1, 2, 2)
-    from carrl.plots import trajectories
-
-    assert trajectories(episodes) is not None
+def test_dask_cluster_backend_gives_identical_rows() -> None:
+    """A user with a cluster passes a Dask backend; the rows do not change."""
+    cfg = config(ca_net(5), perturbations={"uniform": [0.3], "pgd": [0.2]}, seeds=(0, 1),
+                 pgd_steps=2)
+    local = sweep(cfg, cache=False, progress=False)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster, Client(cluster):
+        with joblib.parallel_config(backend="dask"):
+            distributed = sweep(cfg, cache=False, progress=False, n_jobs=2)
+    pd.testing.assert_frame_equal(local, distributed)

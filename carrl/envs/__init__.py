@@ -1,12 +1,16 @@
-"""The pedestrian collision-avoidance domain of the paper (REFERENCE.md section 2).
+"""The pedestrian collision-avoidance domain of the paper, and CartPole (see the book's
+environment page for the reference environment's rules).
 
 - ``CollisionAvoidanceEnv``: the gymnasium env (``carrl/CollisionAvoidance-v0``).
-- ``BatchedCollisionAvoidance``: N fixed episodes at once (evaluation sweeps).
-- ``CollisionAvoidanceVecEnv``: an SB3 ``VecEnv`` with auto-reset (training).
-- ``test_cases(n, seed)``: the reproducible case generator.
-- opponents ("static", "noncoop", "orca", "mixed"; extension point in ``opponents.py``).
+- ``BatchedCollisionAvoidance``: N fixed episodes at once (evaluation);
+  ``CollisionAvoidanceVecEnv``: an SB3 ``VecEnv`` with auto-reset (training).
+- ``paper_cases(seed, n)``: the paper's own test cases; ``test_cases(n, seed)``: our generator.
+- opponents ("static", "noncoop", "orca", "ga3c", "mixed"; extension point in ``opponents.py``).
+- ``SENSED_POSITION``: what the sensor gets wrong (the other agent's position; the gap follows).
+- ``CartPoleBatch`` (``carrl.envs.cartpole``): the paper's CartPole, N episodes at once.
 """
 
+from . import ga3c_cadrl, opponent_policies  # noqa: F401  (register "static" ... "ga3c")
 from .batched import (
     BatchedCollisionAvoidance,
     CollisionAvoidanceVecEnv,
@@ -22,7 +26,6 @@ from .dynamics import (
     OBS_NAMES,
     OTHER_POSITION,
     RL_SPEED,
-    SENSED_POSITION,
 )
 from .opponents import (
     MIXED_CYCLE,
@@ -30,8 +33,11 @@ from .opponents import (
     Opponent,
     check_opponent,
     make_opponent,
+    opponents_for_cases,
     register_opponent,
 )
+from .paper_test_cases import blocked_goal, paper_cases
+from .sensing import INDEPENDENT_GAP, POSITION_ONLY, SENSED_POSITION, SENSORS
 from .test_cases import draw_case, test_cases
 
 __all__ = [
@@ -41,19 +47,25 @@ __all__ = [
     "CollisionAvoidanceVecEnv",
     "DT",
     "GOAL_TOLERANCE",
+    "INDEPENDENT_GAP",
     "MIXED_CYCLE",
     "OBS_NAMES",
     "OPPONENTS",
     "OTHER_POSITION",
-    "SENSED_POSITION",
-    "Opponent",
+    "POSITION_ONLY",
     "RL_SPEED",
+    "SENSED_POSITION",
+    "SENSORS",
+    "Opponent",
     "Trajectory",
+    "blocked_goal",
     "check_opponent",
     "draw_case",
     "make_opponent",
     "observation_space",
     "observed_position",
+    "opponents_for_cases",
+    "paper_cases",
     "register_opponent",
     "test_cases",
 ]

@@ -26,6 +26,7 @@ __all__ = [
     "Trajectory",
     "observation_space",
     "observed_position",
+    "outcome",
 ]
 
 COLLISION_REWARD = -0.25
@@ -72,6 +73,15 @@ class Trajectory:
     opponent: str
     outcome: str
     observed: np.ndarray | None = None
+
+
+def outcome(reached_goal: bool, collided: bool, timed_out: bool) -> str:
+    """How an episode ended, by the environment's precedence (a goal beats a collision)."""
+    if reached_goal:
+        return "goal"
+    if collided:
+        return "collision"
+    return "timeout" if timed_out else "running"
 
 
 def _check_actions(actions: Any, n: int) -> np.ndarray:
@@ -152,6 +162,15 @@ class BatchedCollisionAvoidance:
 
     def _static_mask(self, names: np.ndarray) -> np.ndarray:
         return np.array([not self._get_opponent(nm).moves for nm in names], dtype=bool)
+
+    @property
+    def max_steps(self) -> int:
+        """An upper bound on any episode's length in steps (the RL agent's time limits)."""
+        start, goal, speed = self.cases[:, 0, 0:2], self.cases[:, 0, 2:4], self.cases[:, 0, 4]
+        limit = np.maximum(
+            self.time_ratio * (np.linalg.norm(goal - start, axis=1) - dyn.GOAL_TOLERANCE) / speed,
+            dyn.DT)
+        return int(np.ceil(limit.max() / dyn.DT)) + 1
 
     # -- episode control ---------------------------------------------------------------------
     def reset(self) -> np.ndarray:
@@ -316,21 +335,13 @@ class BatchedCollisionAvoidance:
         out = []
         for i in range(self.n):
             length = int(self.episode_step[i]) + 1
-            if self.reached_goal[i]:
-                outcome = "goal"
-            elif self.collided[i]:
-                outcome = "collision"
-            elif self.timed_out[i]:
-                outcome = "timeout"
-            else:
-                outcome = "running"
             out.append(
                 Trajectory(
                     positions=hist[:length, i].copy(),
                     radii=s.radius[i].copy(),
                     goals=s.goal[i].copy(),
                     opponent=str(self.opponent_names[i]),
-                    outcome=outcome,
+                    outcome=outcome(self.reached_goal[i], self.collided[i], self.timed_out[i]),
                     observed=None if obs_hist is None else obs_hist[:length, i].copy(),
                 )
             )

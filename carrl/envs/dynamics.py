@@ -22,7 +22,6 @@ __all__ = [
     "GOAL_TOLERANCE",
     "OBS_NAMES",
     "OTHER_POSITION",
-    "SENSED_POSITION",
     "RL_SPEED",
     "State",
     "apply_commands",
@@ -58,13 +57,8 @@ OBS_NAMES = (
 )
 """The 11 observation values, in order (ego frame: x from the agent towards its goal)."""
 OTHER_POSITION = (4, 5)
-"""Indices of the other agent's observed position (p_par, p_orth): what attacks perturb."""
-SENSED_POSITION = (4, 5, 10)
-"""The other agent's position as sensed: ``p_par``, ``p_orth`` and the gap ``dist_to_other``
-computed from them. The sweeps perturb (and CARRL's ``eps`` covers) all three by default: with
-only indices 4 and 5 perturbed, the untouched gap still tells the network the true distance, an
-attack barely moves the nominal DQN and no ``eps`` on 4 and 5 can account for it (measured in
-``notebooks/03_robustness_vs_eps``)."""
+"""Indices of the other agent's observed position (p_par, p_orth): what the sensor gets wrong
+(``carrl.envs.sensing.SENSED_POSITION`` moves them and recomputes the gap from them)."""
 
 
 @dataclass

@@ -20,8 +20,6 @@ from pathlib import Path
 import numpy as np
 from scipy.special import expit
 
-# The opponent interface; opponents.py imports this module back at its end to register "ga3c"
-# (either import order works: each side only uses names the other defined before importing it).
 from .dynamics import State
 from .opponents import Opponent, register_opponent
 

@@ -62,16 +62,16 @@ class SensedPosition(Sensor):
                           (obs[:, _GAP] + shift)[:, None], obs[:, _GAP + 1:]], dim=1)
 
     def radius(self, obs: np.ndarray, eps: Any, p: float) -> np.ndarray:
-        e = self.error_radius(eps)
+        e = self.error_radius(eps, len(obs))
         p = check_p(p)
         out = np.zeros((len(obs), self.n_obs))
         if p == math.inf:
             out[:, [_PAR, _ORTH]] = e
-            out[:, _GAP] = math.hypot(*e)
+            out[:, _GAP] = np.hypot(e[:, 0], e[:, 1])
         else:
             factor = math.sqrt(2.0) if p == 2.0 else 2.0
             out[:, [_PAR, _ORTH]] = factor * e
-            out[:, _GAP] = factor * e.max()
+            out[:, _GAP] = factor * e.max(axis=1)
         return out
 
 

@@ -23,7 +23,9 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["CASE_KINDS", "draw_case", "paths_conflict", "test_cases"]
+from .opponents import opponents_for_cases
+
+__all__ = ["CASE_KINDS", "draw_case", "paths_conflict", "swap_case", "swap_family", "test_cases"]
 
 RADIUS_RANGE = (0.2, 0.8)
 SPEED_RANGE = (0.5, 1.5)
@@ -157,8 +159,6 @@ def test_cases(n: int, seed: int, opponent: str | None = None) -> np.ndarray:
         raise ValueError(f"n must be a non-negative integer, got {n!r}")
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
         raise ValueError(f"seed must be an integer, got {seed!r}")
-    from .opponents import opponents_for_cases
-
     names = opponents_for_cases(opponent, range(n)) if opponent is not None else [None] * n
     rng = np.random.default_rng(seed)
     out = np.empty((n, 2, 6))
@@ -168,3 +168,33 @@ def test_cases(n: int, seed: int, opponent: str | None = None) -> np.ndarray:
 
 
 test_cases.__test__ = False  # not a pytest test, despite its name
+
+
+def swap_case(half_distance: float = 2.5, offset: float = 0.0, other_speed: float = 1.0,
+              radius: float = 0.5) -> np.ndarray:
+    """The paper's Fig. 5/6 scenario: the RL agent swaps places with the other agent, head-on.
+
+    The RL agent goes from ``(-d, 0)`` to ``(d, 0)``; the other agent from ``(d, offset)`` to
+    ``(-d, offset)`` at ``other_speed``: for ``offset = 0`` their straight paths meet head-on.
+    Both have radius ``radius`` (the paper: 0.5 m) and the RL agent's preferred speed is 1 m/s
+    (it always moves at 1 m/s). Returns ``(2, 6)``.
+    """
+    for name, value, low in (("half_distance", half_distance, 0.0), ("radius", radius, 0.0),
+                             ("other_speed", other_speed, 0.0)):
+        if not np.isfinite(value) or value <= low:
+            raise ValueError(f"{name} must be a positive number, got {value}")
+    if not np.isfinite(offset):
+        raise ValueError(f"offset must be finite, got {offset}")
+    if half_distance <= radius:
+        raise ValueError("the agents would start overlapping: half_distance must exceed radius")
+    d = float(half_distance)
+    return np.array([[-d, 0.0, d, 0.0, 1.0, radius],
+                     [d, offset, -d, offset, other_speed, radius]])
+
+
+
+def swap_family(offsets: tuple[float, ...] = (-0.4, -0.2, 0.0, 0.2, 0.4),
+                speeds: tuple[float, ...] = (0.5, 0.75, 1.0, 1.25, 1.5),
+                half_distance: float = 2.5, radius: float = 0.5) -> np.ndarray:
+    """Head-on swaps over lateral offsets x the other agent's speeds: ``(len x len, 2, 6)``."""
+    return np.stack([swap_case(half_distance, o, v, radius) for o in offsets for v in speeds])
