@@ -52,8 +52,8 @@ def test_runner_counts_steps_rewards_and_certified_decisions() -> None:
     np.testing.assert_array_equal(out.certified, out.record.certified.sum(axis=0,
                                   where=out.record.active))
     assert ((0 <= out.certified_rate) & (out.certified_rate <= 1)).all()
-    lower, upper = out.record.q_lower, out.record.q_upper
-    assert (lower <= out.record.q_values + 1e-6).all() and (out.record.q_values <= upper + 1e-6).all()
+    lower, q, upper = out.record.q_lower, out.record.q_values, out.record.q_upper
+    assert (lower <= q + 1e-6).all() and (q <= upper + 1e-6).all()
 
 
 def test_a_dqn_plays_as_the_nominal_policy() -> None:
