@@ -33,6 +33,7 @@ from carrl.envs import (
 from carrl.envs.cartpole import CARTPOLE_SENSOR, CartPoleBatch, initial_states
 from carrl.envs.cartpole import OBS_NAMES as CARTPOLE_OBS
 from carrl.envs.ga3c_cadrl import WEIGHTS_PATH as GA3C_WEIGHTS
+from carrl.envs.opponent_policies import ORCA_TIME_HORIZON
 from carrl.envs.paper_test_cases import N_CASES, N_SEED_FILES, PAPER_CASES_PATH, blocked_goal
 from carrl.envs.paper_test_cases import paper_cases as load_paper_cases
 from carrl.envs.sensing import SENSORS as CA_SENSORS
@@ -113,7 +114,7 @@ def _options(name: str, given: Mapping[str, Any], defaults: Mapping[str, Any]) -
 # ---------------------------------------------------------------- collision avoidance
 CASE_SOURCES = ("paper", "generated")
 _CA_DEFAULTS = {"cases": "paper", "opponent": "mixed", "time_ratio": 8.0,
-                "orca_time_horizon": 5.0}
+                "orca_time_horizon": ORCA_TIME_HORIZON}
 
 
 def _ca_options(given: Mapping[str, Any]) -> dict[str, Any]:

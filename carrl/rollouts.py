@@ -17,6 +17,7 @@ from carrl.attacks import Perturbation
 from carrl.envs import ACTIONS, BatchedCollisionAvoidance, Trajectory
 from carrl.envs.batched import outcome
 from carrl.envs.dynamics import ego_frame, validate_cases
+from carrl.envs.opponent_policies import ORCA_TIME_HORIZON
 from carrl.episodes import as_policy, run_episodes
 
 __all__ = ["Trajectories", "rollout"]
@@ -107,7 +108,7 @@ def rollout(
     *,
     keys: np.ndarray | None = None,
     time_ratio: float = 8.0,
-    orca_time_horizon: float = 5.0,
+    orca_time_horizon: float = ORCA_TIME_HORIZON,
 ) -> Trajectories:
     """Run N collision-avoidance episodes with full per-step records (see ``Trajectories``).
 

@@ -83,7 +83,8 @@ def test_head_on_straight_collides(opponent):
 
 
 def test_head_on_straight_orca_avoids():
-    env = CollisionAvoidanceEnv(opponent="orca")
+    # With the reference env's default 5 s horizon ORCA sidesteps an agent that walks straight.
+    env = CollisionAvoidanceEnv(opponent="orca", orca_time_horizon=5.0)
     env.reset(options={"agents": HEAD_ON})
     steps = run_episode(env)
     *_, (obs, reward, terminated, truncated, info) = steps
@@ -359,17 +360,18 @@ def pyrvo_reference_episode(case, actions, time_horizon=5.0, ratio=8.0):
     return np.array(traj)
 
 
-def test_orca_matches_pyrvo_per_episode():
+@pytest.mark.parametrize("horizon", [1.0, 5.0])
+def test_orca_matches_pyrvo_per_episode(horizon):
     cases = test_cases(8, seed=5)
     rng = np.random.default_rng(1)
     acts = rng.integers(3, 8, size=(len(cases), 400))
-    batch = BatchedCollisionAvoidance(cases, "orca", record=True)
+    batch = BatchedCollisionAvoidance(cases, "orca", record=True, orca_time_horizon=horizon)
     batch.reset()
     while batch.active.any():
         batch.step(acts[np.arange(len(cases)), batch.episode_step])
     trajs = batch.trajectories()
     for i, case in enumerate(cases):
-        ref = pyrvo_reference_episode(case, acts[i])
+        ref = pyrvo_reference_episode(case, acts[i], time_horizon=horizon)
         assert trajs[i].positions.shape == ref.shape
         np.testing.assert_allclose(trajs[i].positions, ref, rtol=0, atol=1e-9)
 

@@ -17,6 +17,7 @@ import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from . import dynamics as dyn
+from .opponent_policies import ORCA_TIME_HORIZON
 from .opponents import Opponent, make_opponent, opponents_for_cases
 from .test_cases import draw_case
 
@@ -122,7 +123,7 @@ class BatchedCollisionAvoidance:
         opponents: str | Sequence[str] = "noncoop",
         time_ratio: float = 8.0,
         *,
-        orca_time_horizon: float = 5.0,
+        orca_time_horizon: float = ORCA_TIME_HORIZON,
         opponent_options: Mapping[str, Mapping[str, Any]] | None = None,
         getting_close_penalty: bool = False,
         time_penalty: float = 0.0,

@@ -15,6 +15,7 @@ import numpy as np
 
 from . import dynamics as dyn
 from .batched import BatchedCollisionAvoidance, Trajectory, observation_space, observed_position
+from .opponent_policies import ORCA_TIME_HORIZON
 from .opponents import check_opponent, opponents_for_cases
 from .test_cases import draw_case
 
@@ -44,7 +45,7 @@ class CollisionAvoidanceEnv(gym.Env):
         time_ratio: float = 8.0,
         render_mode: str | None = None,
         *,
-        orca_time_horizon: float = 5.0,
+        orca_time_horizon: float = ORCA_TIME_HORIZON,
         opponent_options: Mapping[str, Mapping[str, Any]] | None = None,
         getting_close_penalty: bool = False,
         time_penalty: float = 0.0,

@@ -15,7 +15,11 @@ import pyrvo
 from .dynamics import DT, State, ego_frame, wrap
 from .opponents import Opponent, register_opponent
 
-__all__ = ["ORCA", "NonCooperative", "Static"]
+__all__ = ["ORCA", "ORCA_TIME_HORIZON", "NonCooperative", "Static"]
+
+ORCA_TIME_HORIZON = 1.0
+"""ORCA's time horizon (s) by default: the setting the paper's network was trained against in the
+reference environment (whose own default, 5 s, is one keyword away)."""
 
 
 class Static(Opponent):
@@ -58,7 +62,7 @@ class ORCA(Opponent):
     max_turn = np.pi / 6
     radius_factor = 1.05
 
-    def __init__(self, time_horizon: float = 5.0) -> None:
+    def __init__(self, time_horizon: float = ORCA_TIME_HORIZON) -> None:
         if not math.isfinite(time_horizon) or time_horizon <= 0:
             raise ValueError(f"ORCA time_horizon must be a positive number, got {time_horizon}")
         self.time_horizon = float(time_horizon)
