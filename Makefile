@@ -16,8 +16,10 @@ export JUPYTER_DATA_DIR   := $(CACHE)/jupyter/data
 export JUPYTER_RUNTIME_DIR:= $(CACHE)/jupyter/runtime
 export SB3_LOGDIR         := $(CACHE)/sb3
 export PYDEVD_DISABLE_FILE_VALIDATION := 1
+# carrl's own caches and training runs (the package's default is the per-user cache folder).
+export CARRL_CACHE_DIR    ?= $(CACHE)/carrl
 
-.PHONY: env test lint book figures train bench clean
+.PHONY: env test lint book figures train ship bench clean
 
 env: $(STAMP)
 
@@ -44,15 +46,25 @@ book: $(STAMP)
 figures: $(STAMP)
 	$(PY) tools/build_book.py --mode $(if $(FULL),full,quick)
 
-# Retrain the shipped models (models/*.zip + CSV logs + JSON run records) with their configs'
-# seeds. `make train STEPS=2000` is a quick smoke run; it writes to .cache/train-smoke instead of
-# models/ unless TRAIN_OUT is given.
+# Train both models with their configs' seeds into new run folders under $(CARRL_CACHE_DIR)/runs
+# (<name>-seed<S>-<time>); the shipped models are not touched. `make train STEPS=2000` is a
+# smoke run; TRAIN_OUT=DIR writes into DIR instead. `make ship` replaces the shipped models.
 STEPS     ?=
-TRAIN_OUT ?= $(if $(STEPS),$(CACHE)/train-smoke,models)
+TRAIN_OUT ?=
+TRAIN_ARGS = $(if $(STEPS),--steps $(STEPS)) $(if $(TRAIN_OUT),--out $(TRAIN_OUT))
 
 train: $(STAMP)
-	$(PY) -m carrl.train cartpole $(if $(STEPS),--steps $(STEPS)) --out $(TRAIN_OUT)
-	$(PY) -m carrl.train collision-avoidance $(if $(STEPS),--steps $(STEPS)) --out $(TRAIN_OUT)
+	$(PY) -m carrl train cartpole $(TRAIN_ARGS)
+	$(PY) -m carrl train collision-avoidance $(TRAIN_ARGS)
+
+# Retrain the shipped models over carrl/data/models (package data, about 25 minutes), measure the
+# training benchmark and rewrite both model cards from the new files (a sweep each).
+ship: $(STAMP)
+	$(PY) -m carrl train cartpole --ship
+	$(PY) -m carrl train collision-avoidance --ship
+	$(PY) benchmarks/bench_train.py --json $(CACHE)/bench_train.json
+	$(PY) -m carrl card cartpole
+	$(PY) -m carrl card collision-avoidance --benchmark $(CACHE)/bench_train.json
 
 # Speed claims, each measured side by side in one run (see each script's docstring).
 bench: $(STAMP)

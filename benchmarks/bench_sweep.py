@@ -8,7 +8,7 @@ the paper's setting: one gymnasium env, the attack wrapper, and ``CARRLPolicy.pr
 one observation at a time. Both sides play the same cases (seed 0), so their outcomes are
 compared too. One torch thread (the machine is shared); the ratio is what carries over.
 
-    .venv/bin/python benchmarks/bench_sweep.py [--model models/collision_avoidance_dqn.zip]
+    .venv/bin/python benchmarks/bench_sweep.py [--model PATH.zip (default: the shipped model)]
         [--episodes-per-seed 20] [--loop-episodes 2] [--opponents noncoop orca]
 """
 
@@ -28,18 +28,17 @@ from carrl.attacks import FGST, PerturbedObservation
 from carrl.defense import CARRLPolicy, eps_vector
 from carrl.envs import SENSED_POSITION, test_cases
 from carrl.evaluate import CA_ENV, sweep
+from carrl.models import load_model, model_path
 
 GRID_EPISODES = 11 * 5 * 2 * 500
 EPS = [round(float(e), 3) for e in np.linspace(0.0, 0.5, 11)]
 FGST_MAG, NOISE_MAG = 0.2, 0.3
-SHIPPED = Path(__file__).resolve().parents[1] / "models" / "collision_avoidance_dqn.zip"
+SHIPPED = model_path("collision-avoidance")
 
 
 def load(model: str | None) -> tuple[object, str]:
     path = Path(model) if model else SHIPPED
     if path.is_file():
-        from carrl.train import load_model
-
         return load_model(path), str(path)
     if model:
         raise FileNotFoundError(model)

@@ -35,6 +35,7 @@ from tqdm.auto import tqdm
 import carrl
 from carrl.attacks import PERTURBATIONS, Perturbation, UniformNoise, make_perturbation
 from carrl.defense import CARRLPolicy
+from carrl.models import load_model, model_path
 from carrl.networks import linear_relu_layers, q_network
 
 __all__ = [
@@ -144,11 +145,7 @@ def _file_hash(path: Path) -> str:
 def _load(model: Any) -> tuple[torch.nn.Sequential, str | None]:
     """The Q-network of ``model`` (object, path or shipped name) and its file hash if any."""
     if isinstance(model, str | os.PathLike):
-        from carrl.train import CONFIGS, MODELS_DIR, load_model
-
-        path = Path(model)
-        if isinstance(model, str) and model in CONFIGS:
-            path = MODELS_DIR / f"{CONFIGS[model].stem}.zip"
+        path = model_path(model)
         loaded = load_model(model)
         return q_network(loaded), _file_hash(path) if path.is_file() else None
     return q_network(model), None
@@ -422,7 +419,7 @@ def sweep(
     """Evaluate CARRL over a grid; one row per episode (columns ``COLUMNS``).
 
     ``model``: SB3 DQN / ``QNetwork`` / ``nn.Sequential``, a path to an SB3 ``.zip`` or a shipped
-    model name (``carrl.train.load_model``). ``env_id``: ``"carrl/CollisionAvoidance-v0"``
+    model name (``carrl.models.load_model``). ``env_id``: ``"carrl/CollisionAvoidance-v0"``
     (perturbation and ``eps`` on ``perturbed``, default ``carrl.envs.SENSED_POSITION``: the other
     agent's position and the gap computed from it; ``opponent`` one of ``carrl.envs.OPPONENTS``,
     default ``"mixed"``: case ``i`` meets ``MIXED_CYCLE[i % len(MIXED_CYCLE)]``, and the row's

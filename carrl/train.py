@@ -1,14 +1,14 @@
-"""Train the nominal DQNs that CARRL defends, from named configs (paper hyperparameters).
+"""Train the nominal DQNs that CARRL defends, from named configs (the paper's hyperparameters).
 
 CARRL is an execution-time add-on: every experiment needs a trained, non-dueling SB3 ``DQN``
-(``MlpPolicy``). This module holds the named configs (``CONFIGS``), ``train`` (one seeded run that
-writes ``<stem>.zip``, a per-episode CSV log and a JSON record of the run into an output folder),
-``load_model`` (shipped model by name, or any path, with clear errors) and the CLI::
+(``MlpPolicy``). This module holds the named configs (``CONFIGS``), the training environments,
+the callbacks (per-episode log, best-checkpoint selection) and ``train``: one seeded run that
+writes the model archive, a per-episode CSV log and a JSON record of the run into a folder.
 
-    python -m carrl.train cartpole|collision-avoidance [--seed S] [--steps N] [--out DIR]
-    python -m carrl.train tune cartpole [--trials N]      # optuna TPE search, prints the best
-    python -m carrl.train card NAME                        # evaluate with sweep, write the card
-    python -m carrl.train bench NAME                       # steps/s, single vs batched env
+Training never overwrites the shipped models unless asked to: by default a run goes to a new
+folder under the per-user cache (``carrl.io.cache_dir("runs")``); ``ship=True`` writes into the
+package data instead (``carrl.models.MODELS_DIR``), after which the model card must be rewritten
+(``carrl card NAME``) before the shipped name loads again. ``carrl train`` is the command line.
 
 SB3's own logger is replaced by an empty one, so no TensorBoard files and no ``/tmp/SB3-*``
 folders are written.
@@ -16,18 +16,16 @@ folders are written.
 
 from __future__ import annotations
 
-import argparse
 import csv
+import io
 import json
 import os
 import platform
-import tempfile
 import time
 import warnings
-import zipfile
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -39,31 +37,27 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
+from carrl import models
+from carrl.envs import BatchedCollisionAvoidance, CollisionAvoidanceVecEnv, test_cases
+from carrl.io import atomic_write, atomic_write_text, cache_dir, ensure_writable
+from carrl.models import SHIPPED, ModelFiles
+
 __all__ = [
-    "CARD_EVALUATION",
-    "CARD_METRICS",
+    "CARTPOLE_MAX_STEPS",
     "CONFIGS",
-    "MODELS_DIR",
+    "SELECTION_SEED",
     "EpisodeLog",
     "KeepBest",
     "TrainConfig",
     "TrainResult",
-    "bench",
     "build_model",
     "evaluate_greedy",
-    "find_point",
     "get_config",
-    "load_model",
     "make_train_env",
-    "render_card",
+    "run_folder",
     "selection_score",
     "train",
-    "tune",
-    "write_card",
 ]
-
-MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
-"""Where the shipped models and their cards live (``models/`` at the repository root)."""
 
 CARTPOLE_MAX_STEPS = 200  # the paper's CartPole (gymnasium's CartPole-v1 with the v0 limit)
 
@@ -99,7 +93,7 @@ CONFIGS: dict[str, TrainConfig] = {
     "cartpole": TrainConfig(
         name="cartpole",
         env="cartpole",
-        stem="cartpole_dqn",
+        stem=SHIPPED["cartpole"].stem,
         net_arch=(4, 4),
         total_timesteps=90_000,
         select_every=2_500,
@@ -134,11 +128,11 @@ CONFIGS: dict[str, TrainConfig] = {
     "collision-avoidance": TrainConfig(
         name="collision-avoidance",
         env="collision-avoidance",
-        stem="collision_avoidance_dqn",
+        stem=SHIPPED["collision-avoidance"].stem,
         net_arch=(64, 64),
         total_timesteps=400_000,
         dqn={
-            # The paper's values (REFERENCE.md section 1).
+            # The paper's values (its training hyperparameters).
             "learning_rate": 2.05e-4,
             "exploration_fraction": 0.497,
             "exploration_final_eps": 0.054852,
@@ -214,8 +208,6 @@ def make_train_env(config: TrainConfig, seed: int, single_env: bool = False) -> 
 
         return DummyVecEnv([_single])
     if config.env == "collision-avoidance":
-        from carrl.envs import CollisionAvoidanceVecEnv
-
         return CollisionAvoidanceVecEnv(config.n_envs, seed=seed, **config.env_kwargs)
     raise ValueError(f"config {config.name!r} names unknown env {config.env!r}")
 
@@ -288,10 +280,34 @@ class EpisodeLog(BaseCallback):
 
     def write(self, path: Path) -> None:
         """Write the rows so far as CSV (atomically)."""
-        _write_csv(path, self.rows, self.FIELDS)
+        buffer = io.StringIO()
+        writer = csv.DictWriter(buffer, fieldnames=list(self.FIELDS), lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(self.rows)
+        atomic_write_text(path, buffer.getvalue())
 
 
 SELECTION_SEED = 1_000  # held-out seeds for checkpoint selection; the sweeps use 0-4
+
+
+def evaluate_greedy(model: DQN, config: TrainConfig, seeds: Sequence[int], episodes: int) -> float:
+    """Mean greedy episode reward of ``model`` on the config's env (CartPole only), seeded."""
+    if config.env != "cartpole":
+        raise ValueError("evaluate_greedy supports the cartpole env only")
+    rewards = []
+    for seed in seeds:
+        env = gym.make("CartPole-v1", max_episode_steps=CARTPOLE_MAX_STEPS)
+        for episode in range(episodes):
+            obs, _ = env.reset(seed=int(seed) * 10_000 + episode)
+            total, done = 0.0, False
+            while not done:
+                action, _ = model.predict(obs, deterministic=True)
+                obs, reward, terminated, truncated, _ = env.step(int(action))
+                total += float(reward)
+                done = terminated or truncated
+            rewards.append(total)
+        env.close()
+    return float(np.mean(rewards))
 
 
 def selection_score(model: DQN, config: TrainConfig, episodes: int) -> float:
@@ -303,8 +319,6 @@ def selection_score(model: DQN, config: TrainConfig, episodes: int) -> float:
     if config.env == "cartpole":
         return evaluate_greedy(model, config, seeds=(SELECTION_SEED,), episodes=episodes)
     if config.env == "collision-avoidance":
-        from carrl.envs import BatchedCollisionAvoidance, test_cases
-
         cases = test_cases(episodes, seed=SELECTION_SEED, opponent="mixed")
         env = BatchedCollisionAvoidance(cases, "mixed")
         obs = env.reset()
@@ -368,42 +382,6 @@ class TrainResult:
     steps_per_s: float
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="") as handle:
-            handle.write(text)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; these files are meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _atomic_save_model(model: DQN, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".zip")
-    os.close(fd)
-    try:
-        model.save(tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _write_csv(path: Path, rows: list[dict[str, Any]], fields: Sequence[str]) -> None:
-    import io
-
-    buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=list(fields), lineterminator="\n")
-    writer.writeheader()
-    writer.writerows(rows)
-    _atomic_write_text(path, buffer.getvalue())
-
-
 def build_model(config: TrainConfig, seed: int, env: VecEnv | None = None) -> DQN:
     """Create the untrained SB3 ``DQN`` of ``config`` (CPU, seeded, SB3 logging silenced)."""
     env = make_train_env(config, seed) if env is None else env
@@ -412,33 +390,72 @@ def build_model(config: TrainConfig, seed: int, env: VecEnv | None = None) -> DQ
     return model
 
 
+def run_folder(config: TrainConfig, seed: int) -> Path:
+    """A new, empty folder for one run under the per-user cache: ``runs/<name>-seed<S>-<time>``.
+
+    Named by the start time (UTC) so that runs never overwrite each other; a numeric suffix
+    separates runs started in the same second.
+    """
+    root = cache_dir("runs")
+    ensure_writable(root)
+    base = f"{config.name}-seed{seed}-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
+    for attempt in range(1, 1_000):
+        folder = root / (base if attempt == 1 else f"{base}-{attempt}")
+        try:
+            folder.mkdir()
+        except FileExistsError:
+            continue
+        return folder
+    raise FileExistsError(f"could not create a fresh run folder {root / base}-N")
+
+
+def _checked_count(name: str, value: Any, minimum: int) -> int:
+    if not isinstance(value, int | np.integer) or isinstance(value, bool) or value < minimum:
+        kind = "non-negative" if minimum == 0 else "positive"
+        raise ValueError(f"{name} must be a {kind} int, got {value!r}")
+    return int(value)
+
+
+def _output_folder(
+    config: TrainConfig, seed: int, out: str | os.PathLike[str] | None, ship: bool
+) -> Path:
+    if ship and out is not None:
+        raise ValueError("give either out (a folder) or ship=True (the package data), not both")
+    if not ship:
+        return run_folder(config, seed) if out is None else ensure_writable(out)
+    if config.name not in SHIPPED or SHIPPED[config.name].stem != config.stem:
+        raise ValueError(f"config {config.name!r} is not a shipped model; only {sorted(SHIPPED)}")
+    return ensure_writable(models.MODELS_DIR)  # read at call time (tests point it elsewhere)
+
+
 def train(
     name: str | TrainConfig,
     seed: int | None = None,
     steps: int | None = None,
     out: str | os.PathLike[str] | None = None,
     progress_bar: bool = False,
+    *,
+    ship: bool = False,
 ) -> TrainResult:
     """Train one config for ``steps`` (default: the config's) and write the model, log and record.
 
-    Writes ``<out>/<stem>.zip`` (SB3 format), ``<out>/<stem>_training_log.csv`` (one row per
-    training episode) and ``<out>/<stem>_training.json`` (config, seed, steps, wall time, steps/s,
-    machine). Runs on one CPU thread so that the same seed gives the same final weights.
+    Writes ``<stem>.zip`` (SB3 format), ``<stem>_training_log.csv`` (one row per training
+    episode) and ``<stem>_training.json`` (config, seed, steps, wall time, steps/s, machine) into
+    ``out``, by default a new run folder under the per-user cache (``run_folder``). ``ship=True``
+    writes them into the package data over the shipped model (its card is then stale: rewrite it
+    with ``carrl card NAME``). The output folder is checked for writability before training. Runs
+    on one CPU thread so that the same seed gives the same final weights.
     """
     config = get_config(name) if isinstance(name, str) else name
-    seed = config.seed if seed is None else seed
-    if not isinstance(seed, int | np.integer) or isinstance(seed, bool) or seed < 0:
-        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
-    total = config.total_timesteps if steps is None else steps
-    if not isinstance(total, int | np.integer) or isinstance(total, bool) or total <= 0:
-        raise ValueError(f"steps must be a positive int, got {steps!r}")
-    out_dir = MODELS_DIR if out is None else Path(out)
+    seed = _checked_count("seed", config.seed if seed is None else seed, 0)
+    total = _checked_count("steps", config.total_timesteps if steps is None else steps, 1)
+    paths = ModelFiles(_output_folder(config, seed, out, ship), config.stem)
     torch.set_num_threads(1)
 
     env = make_train_env(config, seed)
     try:
         model = build_model(config, seed, env)
-        log = EpisodeLog(path=out_dir / f"{config.stem}_training_log.csv")
+        log = EpisodeLog(path=paths.log)
         callbacks: list[BaseCallback] = [log]
         keep = None
         if config.select_every > 0:
@@ -447,21 +464,18 @@ def train(
         start = time.perf_counter()
         with warnings.catch_warnings():  # SB3's bar is tqdm.rich, which warns it is "experimental"
             warnings.filterwarnings("ignore", message="rich is experimental")
-            model.learn(total_timesteps=int(total), callback=callbacks, progress_bar=progress_bar)
+            model.learn(total_timesteps=total, callback=callbacks, progress_bar=progress_bar)
         wall = time.perf_counter() - start
     finally:
         env.close()
     if keep is not None and keep.best_state is not None:
         model.policy.load_state_dict(keep.best_state)
 
-    model_path = out_dir / f"{config.stem}.zip"
-    log_path = out_dir / f"{config.stem}_training_log.csv"
-    record_path = out_dir / f"{config.stem}_training.json"
-    _atomic_save_model(model, model_path)
-    log.write(log_path)
+    atomic_write(paths.model, lambda tmp: model.save(tmp))
+    log.write(paths.log)
     record = {
         "config": asdict(config),
-        "seed": int(seed),
+        "seed": seed,
         "total_timesteps": int(model.num_timesteps),
         "wall_time_s": round(wall, 3),
         "steps_per_s": round(model.num_timesteps / wall, 1),
@@ -485,544 +499,14 @@ def train(
             "torch": torch.__version__,
         },
     }
-    _atomic_write_text(record_path, json.dumps(record, indent=2) + "\n")
+    atomic_write_text(paths.record, json.dumps(record, indent=2) + "\n")
     return TrainResult(
-        model_path=model_path,
-        log_path=log_path,
-        record_path=record_path,
+        model_path=paths.model,
+        log_path=paths.log,
+        record_path=paths.record,
         config=config,
-        seed=int(seed),
+        seed=seed,
         total_timesteps=int(model.num_timesteps),
         wall_time_s=wall,
         steps_per_s=model.num_timesteps / wall,
     )
-
-
-def load_model(name_or_path: str | os.PathLike[str]) -> DQN:
-    """Load a shipped model by config name (``"cartpole"``) or an SB3 ``.zip`` by path.
-
-    Raises ``FileNotFoundError`` for a missing file (naming it and, for a shipped model, how to
-    train it) and ``ValueError`` for a file that is not a readable SB3 DQN archive.
-    """
-    if isinstance(name_or_path, str) and name_or_path in CONFIGS:
-        config = CONFIGS[name_or_path]
-        path = MODELS_DIR / f"{config.stem}.zip"
-        if not path.is_file():
-            raise FileNotFoundError(
-                f"shipped model {name_or_path!r} not found at {path}; "
-                f"train it with `python -m carrl.train {name_or_path}`"
-            )
-    elif isinstance(name_or_path, str | os.PathLike):
-        path = Path(name_or_path)
-        if not path.is_file():
-            hint = f" (known config names: {sorted(CONFIGS)})" if not path.suffix else ""
-            raise FileNotFoundError(f"model file not found: {path}{hint}")
-    else:
-        raise TypeError(f"expected a config name or a path, got {type(name_or_path).__name__}")
-    if not zipfile.is_zipfile(path):
-        raise ValueError(f"{path} is not an SB3 model archive (not a valid zip file)")
-    try:
-        model = DQN.load(path, device="cpu")
-    except Exception as error:  # SB3 raises assorted errors for damaged archives
-        raise ValueError(f"{path} is not a loadable SB3 DQN model: {error}") from error
-    return model
-
-
-# --------------------------------------------------------------------------------------------
-# Benchmark and model cards: the numbers in models/<stem>.md come from the shipped files.
-
-
-def bench(name: str, steps: int = 3_000, seed: int = 0) -> dict[str, Any]:
-    """Training steps/s with the single gymnasium env vs the config's batched env, side by side.
-
-    Both runs do the same work per transition (one gradient step per 4 transitions in the
-    collision-avoidance config: ``train_freq=4`` with 1 env, ``train_freq=1, gradient_steps=2``
-    with 8) and start learning at once (``learning_starts=0``), so the ratio is the env's.
-    """
-    config = get_config(name)
-    torch.set_num_threads(1)
-    per_transition = config.dqn["gradient_steps"] / (config.dqn["train_freq"] * config.n_envs)
-    single_freq = max(1, round(1 / per_transition))
-    variants = {
-        "single": replace(
-            config,
-            n_envs=1,
-            dqn={**config.dqn, "train_freq": single_freq, "gradient_steps": 1},
-        ),
-        "batched": config,
-    }
-    out: dict[str, Any] = {"steps": int(steps), "n_envs_batched": config.n_envs}
-    for label, variant in variants.items():
-        variant = replace(variant, dqn={**variant.dqn, "learning_starts": 0})
-        env = make_train_env(variant, seed, single_env=label == "single")
-        try:
-            model = build_model(variant, seed, env)
-            start = time.perf_counter()
-            model.learn(total_timesteps=int(steps))
-            wall = time.perf_counter() - start
-        finally:
-            env.close()
-        out[f"{label}_steps_per_s"] = round(model.num_timesteps / wall, 1)
-    out["speedup"] = round(out["batched_steps_per_s"] / out["single_steps_per_s"], 2)
-    return out
-
-
-CARD_EVALUATION: dict[str, dict[str, Any]] = {
-    "cartpole": {
-        "env_id": "CartPole-v1",
-        "eps_values": [0.0, 0.01, 0.02, 0.05],
-        "perturbations": {"none": [0.0], "uniform": [0.25]},
-    },
-    "collision-avoidance": {
-        "env_id": "carrl/CollisionAvoidance-v0",
-        "eps_values": [0.0, 0.05, 0.1, 0.15, 0.2],
-        "perturbations": {"none": [0.0], "fgst": [0.23], "uniform": [0.55]},
-    },
-}
-"""The grid each model card reports (the issue's quality bar), run with ``carrl.evaluate.sweep``."""
-
-CARD_METRICS = ("reward", "reached_goal", "collided")
-PAPER_OPPONENTS = ("static", "noncoop", "orca")  # the quality bar's opponents
-
-
-def card_points(df: Any, seed: int = 0) -> list[dict[str, Any]]:
-    """Per grid point (and per opponent): mean, 95 % bootstrap CI, std and per-seed means."""
-    from carrl.evaluate import summarize
-
-    groups = [("all", df)]
-    if df["opponent"].nunique() > 1:
-        groups += [(str(o), g) for o, g in df.groupby("opponent", sort=True)]
-        paper = df[df["opponent"].isin(PAPER_OPPONENTS)]
-        if len(paper) and paper["opponent"].nunique() < df["opponent"].nunique():
-            groups.append(("+".join(PAPER_OPPONENTS), paper))
-    points = []
-    by = ["perturbation", "magnitude", "eps"]
-    for opponent, group in groups:
-        summary = summarize(group, by=by, metrics=CARD_METRICS, seed=seed)
-        for _, row in summary.iterrows():
-            key = {k: row[k] for k in by}
-            sel = group[
-                (group["perturbation"] == key["perturbation"])
-                & (group["magnitude"] == key["magnitude"])
-                & (group["eps"] == key["eps"])
-            ]
-            point: dict[str, Any] = {
-                "perturbation": str(key["perturbation"]),
-                "magnitude": float(key["magnitude"]),
-                "eps": float(key["eps"]),
-                "opponent": opponent,
-                "n": int(row["n"]),
-            }
-            for m in CARD_METRICS:
-                values = sel[m].to_numpy(dtype=np.float64)
-                point[m] = {
-                    "mean": float(row[f"{m}_mean"]),
-                    "ci95": [float(row[f"{m}_lo"]), float(row[f"{m}_hi"])],
-                    "std": float(values.std(ddof=1)) if len(values) > 1 else 0.0,
-                    "per_seed": {
-                        str(k): float(v) for k, v in sel.groupby("seed")[m].mean().items()
-                    },
-                }
-            points.append(point)
-    return points
-
-
-def find_point(
-    card: dict[str, Any], perturbation: str, magnitude: float, eps: float, opponent: str = "all"
-) -> dict[str, Any]:
-    """The card entry of one grid point, or ``KeyError`` naming it."""
-    for point in card["evaluation"]["points"]:
-        if (
-            point["perturbation"] == perturbation
-            and np.isclose(point["magnitude"], magnitude)
-            and np.isclose(point["eps"], eps)
-            and point["opponent"] == opponent
-        ):
-            return point
-    raise KeyError(f"no card point {perturbation}/{magnitude}/eps={eps}/{opponent}")
-
-
-def _sha256(path: Path) -> str:
-    import hashlib
-
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def write_card(
-    name: str,
-    models_dir: str | os.PathLike[str] | None = None,
-    seeds: Sequence[int] = (0, 1, 2, 3, 4),
-    episodes_per_seed: int = 100,
-    bench_steps: int = 3_000,
-) -> Path:
-    """Evaluate the model in ``models_dir`` with ``sweep`` and write ``<stem>.json`` + ``.md``.
-
-    The JSON holds every number of the card (the test suite recomputes a sample of them from the
-    shipped zip); the markdown is rendered from it.
-    """
-    from carrl.evaluate import sweep
-
-    config = get_config(name)
-    folder = MODELS_DIR if models_dir is None else Path(models_dir)
-    model_path = folder / f"{config.stem}.zip"
-    record_path = folder / f"{config.stem}_training.json"
-    model = load_model(model_path)
-    record = json.loads(record_path.read_text()) if record_path.is_file() else None
-    grid = CARD_EVALUATION[name]
-    df = sweep(
-        model_path,
-        grid["env_id"],
-        grid["eps_values"],
-        grid["perturbations"],
-        seeds=tuple(seeds),
-        episodes_per_seed=episodes_per_seed,
-        cache=False,
-        progress=False,
-    )
-    card = {
-        "model": model_path.name,
-        "sha256": _sha256(model_path),
-        "config": asdict(config),
-        "architecture": [[int(w.shape[1]), int(w.shape[0])] for w, _ in _layers(model)],
-        "training": record,
-        "benchmark": bench(name, bench_steps) if bench_steps and config.n_envs > 1 else None,
-        "evaluation": {
-            "function": "carrl.evaluate.sweep",
-            **grid,
-            "seeds": [int(s) for s in seeds],
-            "episodes_per_seed": int(episodes_per_seed),
-            "method": "crown",
-            "p": "inf",
-            "points": card_points(df),
-        },
-        "versions": {
-            "stable_baselines3": _version("stable_baselines3"),
-            "torch": torch.__version__,
-            "gymnasium": gym.__version__,
-        },
-    }
-    json_path = folder / f"{config.stem}.json"
-    _atomic_write_text(json_path, json.dumps(card, indent=1) + "\n")
-    md_path = folder / f"{config.stem}.md"
-    _atomic_write_text(md_path, render_card(card))
-    return md_path
-
-
-def _layers(model: DQN) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    from carrl.networks import linear_relu_layers
-
-    return linear_relu_layers(model)
-
-
-def _version(module: str) -> str:
-    import importlib
-
-    return str(getattr(importlib.import_module(module), "__version__", "?"))
-
-
-def _fmt(stat: dict[str, Any], percent: bool, digits: int) -> str:
-    scale = 100.0 if percent else 1.0
-    lo, hi = (v * scale for v in stat["ci95"])
-    return f"{stat['mean'] * scale:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
-
-
-def _table(
-    points: list[dict[str, Any]], metrics: Sequence[str], percent: set[str], cartpole: bool
-) -> list[str]:
-    goal, collision = ("balanced 200 %", "fell %") if cartpole else ("goal %", "collision %")
-    lines = [
-        f"| perturbation | magnitude | eps | opponent | n | reward | {goal} | {collision} |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
-    ]
-    for point in sorted(points, key=lambda p: (p["perturbation"] != "none", p["magnitude"])):
-        cells = [
-            point["perturbation"],
-            f"{point['magnitude']:g}",
-            f"{point['eps']:g}",
-            point["opponent"],
-            str(point["n"]),
-        ] + [_fmt(point[m], m in percent, 1 if cartpole or m in percent else 3) for m in metrics]
-        lines.append("| " + " | ".join(cells) + " |")
-    return lines
-
-
-def _quality_lines(card: dict[str, Any]) -> list[str]:
-    """The issue's quality bar, checked against the card's own numbers (pass or miss, stated)."""
-
-    def mean(kind: str, mag: float, eps: float, metric: str, opponent: str = "all") -> float:
-        return find_point(card, kind, mag, eps, opponent)[metric]["mean"]
-
-    def mark(ok: bool) -> str:
-        return "met" if ok else "**not met**"
-
-    if card["config"]["env"] == "cartpole":
-        nominal = mean("none", 0, 0, "reward")
-        noisy = mean("uniform", 0.25, 0, "reward")
-        lines = [f"- Nominal reward >= 195 (paper 199): {nominal:.1f}, {mark(nominal >= 195)}."]
-        lines.append(
-            f"- Under uniform noise sigma = 0.25 (paper 141): {noisy:.1f}, a drop of "
-            f"{nominal - noisy:.1f}."
-        )
-        for eps in card["evaluation"]["eps_values"][1:]:
-            robust = mean("uniform", 0.25, eps, "reward")
-            share = (robust - noisy) / (nominal - noisy) if nominal > noisy else float("nan")
-            lines.append(
-                f"- CARRL eps = {eps:g} under that noise: {robust:.1f} "
-                f"({100 * share:+.0f} % of the "
-                "loss recovered" + ("; paper: 180" if eps == 0.05 else "") + ")."
-            )
-        return lines
-    paper = "+".join(PAPER_OPPONENTS)
-    goal = mean("none", 0, 0, "reached_goal", paper)
-    coll = mean("none", 0, 0, "collided", paper)
-    eps_values = card["evaluation"]["eps_values"]
-    attacked = [mean("fgst", 0.23, e, "collided") for e in eps_values]
-    falls = all(b <= a for a, b in zip(attacked, attacked[1:], strict=False))
-    return [
-        f"- No perturbation, {paper}: goal rate {100 * goal:.1f} % (>= 90 %), collision rate "
-        f"{100 * coll:.1f} % (<= 5 %): {mark(goal >= 0.9 and coll <= 0.05)}.",
-        f"- FGST eps_adv = 0.23 m raises the nominal collision rate from "
-        f"{100 * mean('none', 0, 0, 'collided'):.1f} % to {100 * attacked[0]:.1f} %.",
-        "- CARRL collision rate under that attack for eps = "
-        + ", ".join(f"{e:g}" for e in eps_values)
-        + ": "
-        + ", ".join(f"{100 * a:.1f} %" for a in attacked)
-        + f"; falls with eps (paper Fig. 3): {mark(falls and attacked[-1] < attacked[0])}.",
-    ]
-
-
-def render_card(card: dict[str, Any]) -> str:
-    """The markdown model card for ``card`` (the dict ``write_card`` stores as JSON)."""
-    config = card["config"]
-    record = card["training"] or {}
-    lines = [
-        f"# Model card: `{card['model']}`",
-        "",
-        f"Nominal SB3 DQN (`MlpPolicy`, non-dueling) for the **{config['name']}** domain, the "
-        "network CARRL defends. Every number below is generated by "
-        f"`python -m carrl.train card {config['name']}` from the shipped files; the "
-        f"machine-readable copy is `{Path(card['model']).stem}.json` (the test suite recomputes "
-        "a sample of it).",
-        "",
-        f"- File: `models/{card['model']}`, sha256 `{card['sha256'][:16]}...`",
-        "- Architecture (in -> out per Linear layer, ReLU between): "
-        + ", ".join(f"{a}->{b}" for a, b in card["architecture"]),
-        f"- Versions: SB3 {card['versions']['stable_baselines3']}, torch "
-        f"{card['versions']['torch']}, gymnasium {card['versions']['gymnasium']}",
-        "",
-        "## Training",
-        "",
-        f"- Config `{config['name']}` (`carrl.train.CONFIGS`), seed {record.get('seed', '?')}, "
-        f"{record.get('total_timesteps', '?')} steps, {config['n_envs']} env(s) at once.",
-        f"- {config['notes']}",
-        "- DQN keyword arguments: "
-        + ", ".join(f"`{k}={v}`" for k, v in config["dqn"].items())
-        + f", `net_arch={list(config['net_arch'])}`.",
-    ]
-    if record:
-        machine = record.get("machine", {})
-        lines.append(
-            f"- Wall time of the full run on this machine: {record['wall_time_s']:.0f} s "
-            f"({record['steps_per_s']:.0f} steps/s; {machine.get('cpu_count')} CPU cores "
-            f"shared, {machine.get('torch_threads')} torch thread, {machine.get('processor')})."
-        )
-        selection = record.get("selection")
-        if selection:
-            lines.append(
-                f"- Checkpoint selection: the greedy policy was scored every "
-                f"{selection['every']} steps on {selection['episodes']} held-out episodes "
-                f"(seed {selection['seed']}, not an evaluation seed); the shipped weights are "
-                f"those of step {selection['best_step']} (score {selection['best_score']:.3g})."
-            )
-        lines.append(f"- Per-episode training log: `{Path(card['model']).stem}_training_log.csv`.")
-    bench_result = card.get("benchmark")
-    if bench_result:
-        lines += [
-            "",
-            "## Benchmark: training steps per second",
-            "",
-            f"Measured side by side over {bench_result['steps']} steps each, same updates per "
-            "transition, learning from the first step:",
-            "",
-            "| env | steps/s |",
-            "| --- | --- |",
-            f"| single (1 env) | {bench_result['single_steps_per_s']:.0f} |",
-            f"| batched ({bench_result['n_envs_batched']} envs) | "
-            f"{bench_result['batched_steps_per_s']:.0f} |",
-            "",
-            f"Speed-up of the batched env: {bench_result['speedup']:.2f} x.",
-        ]
-        if record and bench_result["n_envs_batched"] > 1:
-            estimate = record["total_timesteps"] / bench_result["single_steps_per_s"]
-            lines.append(
-                f"The full run would take about {estimate:.0f} s with the single env "
-                f"(estimated from that rate) against {record['wall_time_s']:.0f} s measured."
-            )
-    evaluation = card["evaluation"]
-    percent = {"reached_goal", "collided"}
-    cartpole = config["env"] == "cartpole"
-    lines += [
-        "",
-        "## Evaluation",
-        "",
-        f"`carrl.evaluate.sweep` on `{evaluation['env_id']}`, seeds {evaluation['seeds']} x "
-        f"{evaluation['episodes_per_seed']} episodes per point, CARRL with CROWN bounds, L_inf "
-        "ball; `eps = 0` is the nominal DQN. Means with 95 % bootstrap intervals; goal and "
-        "collision rates in %."
-        + ("" if cartpole else " Noise, attacks and CARRL's `eps` act on the other agent's "
-           "sensed position (`carrl.envs.SENSED_POSITION`: `p_par`, `p_orth` and the gap "
-           "`dist_to_other` computed from them)."),
-        "",
-    ]
-    points = evaluation["points"]
-    nominal = [p for p in points if p["perturbation"] == "none" and p["eps"] == 0]
-    multi = len(nominal) > 1
-    if multi:
-        lines += ["### Nominal DQN, no perturbation, per opponent", ""]
-        lines += _table(nominal, CARD_METRICS, percent, cartpole)
-        lines += ["", "### Perturbations and CARRL", ""]
-    shown = {"all", "+".join(PAPER_OPPONENTS)}
-    lines += _table([p for p in points if p["opponent"] in shown], CARD_METRICS, percent, cartpole)
-    lines += [
-        "",
-        "Per-opponent rows of every grid point, per-seed means and standard deviations are in "
-        "the JSON file.",
-    ]
-    lines += ["", "## Quality bar (issue 5)", "", *_quality_lines(card)]
-    lines += [
-        "",
-        "## Reproduce",
-        "",
-        "```bash",
-        f"python -m carrl.train {config['name']}        # or: make train",
-        f"python -m carrl.train card {config['name']}   # re-evaluates and rewrites this card",
-        "```",
-        "",
-    ]
-    return "\n".join(lines)
-
-
-# --------------------------------------------------------------------------------------------
-# Hyperparameter search (optuna, TPE), CartPole only: the paper tuned by Bayesian optimisation.
-
-
-def evaluate_greedy(model: DQN, config: TrainConfig, seeds: Sequence[int], episodes: int) -> float:
-    """Mean greedy episode reward of ``model`` on the config's env (CartPole only), seeded."""
-    if config.env != "cartpole":
-        raise ValueError("evaluate_greedy supports the cartpole env only")
-    rewards = []
-    for seed in seeds:
-        env = gym.make("CartPole-v1", max_episode_steps=CARTPOLE_MAX_STEPS)
-        for episode in range(episodes):
-            obs, _ = env.reset(seed=int(seed) * 10_000 + episode)
-            total, done = 0.0, False
-            while not done:
-                action, _ = model.predict(obs, deterministic=True)
-                obs, reward, terminated, truncated, _ = env.step(int(action))
-                total += float(reward)
-                done = terminated or truncated
-            rewards.append(total)
-        env.close()
-    return float(np.mean(rewards))
-
-
-def tune(
-    name: str, trials: int, seed: int | None = None, steps: int | None = None
-) -> dict[str, Any]:
-    """Search DQN hyperparameters with optuna's TPE sampler; return the best values found.
-
-    Each trial trains one seed with checkpoint selection and scores its best checkpoint on the
-    held-out selection seeds (never the evaluation seeds 0-4 of the sweeps). CartPole only.
-    """
-    import optuna
-
-    config = get_config(name)
-    if config.env != "cartpole":
-        raise ValueError(
-            "tune supports the cartpole config only (collision avoidance uses the paper's values)"
-        )
-    seed = config.seed if seed is None else seed
-    torch.set_num_threads(1)
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
-
-    def objective(trial: optuna.Trial) -> float:
-        dqn = dict(config.dqn)
-        dqn["learning_rate"] = trial.suggest_float("learning_rate", 3e-4, 5e-3, log=True)
-        dqn["gamma"] = trial.suggest_categorical("gamma", [0.9, 0.95, 0.98, 0.99])
-        dqn["batch_size"] = trial.suggest_categorical("batch_size", [64, 128])
-        dqn["target_update_interval"] = trial.suggest_categorical(
-            "target_update_interval", [10, 250, 1000]
-        )
-        dqn["exploration_fraction"] = trial.suggest_float("exploration_fraction", 0.05, 0.3)
-        dqn["train_freq"] = trial.suggest_categorical("train_freq", [16, 64, 256])
-        dqn["gradient_steps"] = dqn["train_freq"] // 2
-        trial_config = replace(config, dqn=dqn)
-        env = make_train_env(trial_config, seed)
-        try:
-            model = build_model(trial_config, seed, env)
-            keep = KeepBest(trial_config, config.select_every or 5_000, config.select_episodes)
-            model.learn(total_timesteps=steps or config.total_timesteps, callback=keep)
-        finally:
-            env.close()
-        trial.set_user_attr("best_step", keep.best_step)
-        print(
-            f"trial {trial.number}: {keep.best_score:.1f} at {keep.best_step} {trial.params}",
-            flush=True,
-        )
-        return keep.best_score
-
-    study = optuna.create_study(direction="maximize", sampler=optuna.samplers.TPESampler(seed=seed))
-    study.optimize(objective, n_trials=trials)
-    return {"best_value": study.best_value, "best_params": study.best_params}
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """The CLI: ``python -m carrl.train NAME [--seed --steps --out]`` or ``tune NAME``."""
-    parser = argparse.ArgumentParser(
-        prog="python -m carrl.train", description=__doc__.split("\n")[0]
-    )
-    parser.add_argument(
-        "target", help=f"config name {sorted(CONFIGS)}, or 'tune' / 'card' / 'bench' NAME"
-    )
-    parser.add_argument("config", nargs="?", help="config name (after tune / card / bench)")
-    parser.add_argument("--seed", type=int, default=None, help="default: the config's seed")
-    parser.add_argument("--steps", type=int, default=None, help="override total_timesteps")
-    parser.add_argument("--out", default=None, help=f"output folder (default {MODELS_DIR})")
-    parser.add_argument("--trials", type=int, default=20, help="optuna trials (tune)")
-    parser.add_argument("--bench-steps", type=int, default=3_000, help="steps per bench run")
-    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    args = parser.parse_args(argv)
-    if args.target == "card":
-        if args.config is None:
-            parser.error("card needs a config name, e.g. `card cartpole`")
-        print(write_card(args.config, models_dir=args.out, bench_steps=args.bench_steps))
-        return 0
-    if args.target == "bench":
-        if args.config is None:
-            parser.error("bench needs a config name")
-        print(json.dumps(bench(args.config, args.bench_steps), indent=2))
-        return 0
-    if args.target == "tune":
-        if args.config is None:
-            parser.error("tune needs a config name, e.g. `tune cartpole`")
-        best = tune(args.config, args.trials, seed=args.seed, steps=args.steps)
-        print(json.dumps(best, indent=2))
-        return 0
-    if args.target not in CONFIGS:
-        parser.error(f"unknown config {args.target!r}; choose from {sorted(CONFIGS)} or 'tune'")
-    result = train(
-        args.target,
-        seed=args.seed,
-        steps=args.steps,
-        out=args.out,
-        progress_bar=not args.no_progress,
-    )
-    print(
-        f"{result.config.name}: {result.total_timesteps} steps in {result.wall_time_s:.1f} s "
-        f"({result.steps_per_s:.0f} steps/s) -> {result.model_path}"
-    )
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -14,9 +14,9 @@
 # # Training the nominal DQNs
 #
 # CARRL is an add-on at execution time: it needs a trained Deep Q-Network and never changes it.
-# This page shows how the two shipped models (`models/collision_avoidance_dqn.zip` and
-# `models/cartpole_dqn.zip`) learned, from the CSV logs written during training
-# (`python -m carrl.train NAME`, `make train`). Nothing is retrained here, in any mode.
+# This page shows how the two shipped models (`collision_avoidance_dqn.zip` and
+# `cartpole_dqn.zip`, package data in `carrl/data/models/`) learned, from the CSV logs written
+# during training (`carrl train NAME`, `make ship`). Nothing is retrained here, in any mode.
 #
 # The paper's collision-avoidance DQN: non-dueling, 2 hidden layers of 64 units, learning rate
 # 2.05e-4, epsilon-greedy exploration over the first 49.7 % of training down to 0.054852, replay
@@ -26,7 +26,7 @@
 # %% tags=["parameters"]
 mode = "quick"
 out_dir = "book/_generated"
-models_dir = "models"
+models_dir = ""  # "": the shipped models; or a folder written by `carrl train` (a run folder)
 
 # %%
 # %matplotlib inline
@@ -36,12 +36,13 @@ from pathlib import Path
 import pandas as pd
 from IPython.display import Markdown, display
 
+from carrl.models import MODELS_DIR
 from carrl.plots import save_figure, training_curves
 from carrl.train import CONFIGS
 
 if mode not in ("smoke", "quick", "full"):
     raise ValueError(f"unknown mode {mode!r}")
-models = Path(models_dir)
+models = Path(models_dir) if models_dir else MODELS_DIR
 logs, records = {}, {}
 for name in ("collision-avoidance", "cartpole"):
     stem = CONFIGS[name].stem
@@ -53,7 +54,8 @@ for name in ("collision-avoidance", "cartpole"):
 # ## The training runs
 #
 # Configuration, seed and wall time of each run on the machine that trained it, from the JSON
-# record written beside each model (the model cards `models/*.md` have the evaluation numbers).
+# record written beside each model (the model cards `carrl/data/models/*.md` have the evaluation
+# numbers).
 
 # %%
 rows = []
@@ -89,8 +91,8 @@ fig
 # ## The greedy policies (from the model cards)
 #
 # Exploration off, the paper's protocol (5 seeds x 100 episodes, `carrl.evaluate.sweep`), no
-# perturbation, as recorded in each model's card (`models/*.json`, regenerated from the shipped
-# files by `python -m carrl.train card NAME`). Means with 95 % bootstrap intervals.
+# perturbation, as recorded in each model's card (`carrl/data/models/*.json`, regenerated from
+# the shipped files by `carrl card NAME`). Means with 95 % bootstrap intervals.
 
 # %%
 def fmt(stat: dict, scale: float = 1.0) -> str:

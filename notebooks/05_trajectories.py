@@ -47,9 +47,9 @@ from carrl.attacks import UniformNoise
 from carrl.defense import CARRLPolicy, eps_vector
 from carrl.envs import OBS_NAMES, SENSED_POSITION, test_cases
 from carrl.evaluate import rollout
+from carrl.models import load_model
 from carrl.plots import save_figure, trajectories
 from carrl.recording import record_rollout
-from carrl.train import load_model
 
 if mode not in ("smoke", "quick", "full"):
     raise ValueError(f"unknown mode {mode!r}")

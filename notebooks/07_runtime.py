@@ -44,9 +44,9 @@ from IPython.display import Markdown, display
 from carrl.bounds import prepare, q_bounds
 from carrl.defense import CARRLPolicy, eps_vector
 from carrl.envs import OBS_NAMES, OTHER_POSITION, BatchedCollisionAvoidance, test_cases
+from carrl.models import load_model
 from carrl.networks import linear_relu_layers, q_network
 from carrl.plots import runtime_bars, save_figure
-from carrl.train import load_model
 
 if mode not in ("smoke", "quick", "full"):
     raise ValueError(f"unknown mode {mode!r}")

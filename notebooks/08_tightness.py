@@ -43,9 +43,9 @@ from carrl.bounds import exact_q_lower, prepare, q_bounds
 from carrl.defense import eps_vector
 from carrl.envs import OBS_NAMES, OTHER_POSITION, test_cases
 from carrl.evaluate import rollout
+from carrl.models import load_model
 from carrl.networks import q_network
 from carrl.plots import bound_tightness, save_figure
-from carrl.train import load_model
 
 if mode not in ("smoke", "quick", "full"):
     raise ValueError(f"unknown mode {mode!r}")

@@ -1,18 +1,22 @@
-"""carrl.train: smoke training runs, reproducibility, the shipped models and their cards."""
+"""carrl.train: smoke training runs, reproducibility, where runs are written (never over the
+shipped models unless asked)."""
 
 from __future__ import annotations
 
 import csv
 import json
+import shutil
 import tempfile
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
+from carrl import models as M
 from carrl import train as T
+from carrl.io import sha256_file
+from carrl.models import load_model
 from carrl.networks import linear_relu_layers
 
 SMOKE_STEPS = 1_500
@@ -41,13 +45,13 @@ def smoke_runs(tmp_path_factory: pytest.TempPathFactory) -> list[T.TrainResult]:
 
 
 def _weights(path: Path) -> list[torch.Tensor]:
-    return [t for pair in linear_relu_layers(T.load_model(path)) for t in pair]
+    return [t for pair in linear_relu_layers(load_model(path)) for t in pair]
 
 
 def test_smoke_run_writes_loadable_model_log_and_record(smoke_runs: list[T.TrainResult]) -> None:
     result = smoke_runs[0]
     assert result.model_path.name == "cartpole_dqn.zip"
-    model = T.load_model(result.model_path)
+    model = load_model(result.model_path)
     assert model.num_timesteps >= SMOKE_STEPS
     assert [tuple(w.shape) for w, _ in linear_relu_layers(model)] == [(4, 4), (4, 4), (2, 4)]
 
@@ -86,7 +90,7 @@ def test_selection_keeps_the_best_scoring_checkpoint(tmp_path: Path) -> None:
     record = json.loads(result.record_path.read_text())["selection"]
     scores = dict((step, score) for step, score in record["history"])
     assert record["best_score"] == max(scores.values())
-    model = T.load_model(result.model_path)
+    model = load_model(result.model_path)
     assert T.selection_score(model, config, config.select_episodes) == record["best_score"]
 
 
@@ -105,10 +109,53 @@ def test_no_sb3_tmp_folder(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> N
     ]
 
 
-def test_cli_trains_and_reports(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert T.main(["cartpole", "--steps", "300", "--seed", "1", "--out", str(tmp_path)]) == 0
-    assert "cartpole" in capsys.readouterr().out
-    assert json.loads((tmp_path / "cartpole_dqn_training.json").read_text())["seed"] == 1
+# ---------------------------------------------------------------------------- where runs go
+
+
+def _shipped_digests() -> dict[str, str]:
+    return {p.name: sha256_file(p) for p in sorted(M.MODELS_DIR.iterdir()) if p.is_file()}
+
+
+def test_default_output_is_a_new_run_folder_in_the_cache(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    monkeypatch.setenv("CARRL_CACHE_DIR", str(tmp_path / "cache"))
+    before = _shipped_digests()
+    first = T.train(_smoke_config(), seed=2, steps=300)
+    second = T.train(_smoke_config(), seed=2, steps=300)
+    runs = tmp_path / "cache" / "runs"
+    assert first.model_path.parent.parent == runs == second.model_path.parent.parent
+    assert first.model_path.parent != second.model_path.parent  # a run never overwrites another
+    assert first.model_path.parent.name.startswith("cartpole-seed2-")
+    assert all(
+        torch.equal(x, y)
+        for x, y in zip(_weights(first.model_path), _weights(second.model_path), strict=True)
+    )
+    assert _shipped_digests() == before
+
+
+def test_ship_writes_into_the_package_data_and_stales_the_card(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    folder = tmp_path / "models"
+    shutil.copytree(M.MODELS_DIR, folder)
+    monkeypatch.setattr(M, "MODELS_DIR", folder)
+    result = T.train("cartpole", seed=1, steps=300, ship=True)
+    assert result.model_path == folder / "cartpole_dqn.zip"
+    assert result.record_path == folder / "cartpole_dqn_training.json"
+    with pytest.raises(ValueError, match="does not match its card"):
+        load_model("cartpole")
+    with pytest.raises(ValueError, match="not both"):
+        T.train("cartpole", steps=10, out=tmp_path / "x", ship=True)
+    with pytest.raises(ValueError, match="not a shipped model"):
+        T.train(replace(_smoke_config(), name="cartpole-variant"), steps=10, ship=True)
+
+
+def test_unwritable_output_fails_before_training(tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("a file where the folder should be")
+    with pytest.raises(PermissionError, match="cannot write"):
+        T.train(_smoke_config(), seed=0, steps=10_000_000, out=blocker / "run")
 
 
 # ---------------------------------------------------------------------------- bad input
@@ -119,8 +166,6 @@ def test_unknown_config_name() -> None:
         T.get_config("pong")
     with pytest.raises(ValueError, match="unknown training config"):
         T.train("pong", steps=10)
-    with pytest.raises(SystemExit):
-        T.main(["pong"])
 
 
 @pytest.mark.parametrize("steps", [0, -5, 2.5, True])
@@ -132,137 +177,3 @@ def test_bad_steps(steps: object) -> None:
 def test_bad_seed() -> None:
     with pytest.raises(ValueError, match="seed"):
         T.train("cartpole", seed=-1, steps=10)
-
-
-def test_missing_model_file(tmp_path: Path) -> None:
-    with pytest.raises(FileNotFoundError, match="model file not found"):
-        T.load_model(tmp_path / "nothing.zip")
-    with pytest.raises(FileNotFoundError, match="known config names"):
-        T.load_model("cart-pole")
-
-
-def test_missing_shipped_model(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    monkeypatch.setattr(T, "MODELS_DIR", tmp_path)
-    with pytest.raises(FileNotFoundError, match="python -m carrl.train cartpole"):
-        T.load_model("cartpole")
-
-
-def test_corrupt_model_file(tmp_path: Path, smoke_runs: list[T.TrainResult]) -> None:
-    garbage = tmp_path / "garbage.zip"
-    garbage.write_bytes(b"this is not a zip archive")
-    with pytest.raises(ValueError, match="not an SB3 model archive"):
-        T.load_model(garbage)
-    truncated = tmp_path / "truncated.zip"
-    truncated.write_bytes(smoke_runs[0].model_path.read_bytes()[:2000])
-    with pytest.raises(ValueError, match="garbage|truncated|not an SB3|not a loadable"):
-        T.load_model(truncated)
-    with pytest.raises(TypeError, match="config name or a path"):
-        T.load_model(42)  # type: ignore[arg-type]
-
-
-def test_truncated_zip_keeps_central_directory(tmp_path: Path) -> None:
-    """A valid zip whose members are not an SB3 model: ValueError, not a KeyError deep in SB3."""
-    import zipfile
-
-    path = tmp_path / "other.zip"
-    with zipfile.ZipFile(path, "w") as archive:
-        archive.writestr("hello.txt", "not a model")
-    with pytest.raises(ValueError, match="not a loadable SB3 DQN model"):
-        T.load_model(path)
-
-
-# ---------------------------------------------------------------------------- shipped models
-
-PAPER_ARCH = {"cartpole": (4, [4, 4], 2), "collision-avoidance": (11, [64, 64], 11)}
-
-
-@pytest.mark.parametrize("name", sorted(PAPER_ARCH))
-def test_shipped_model_has_paper_architecture(name: str) -> None:
-    n_in, hidden, n_out = PAPER_ARCH[name]
-    model = T.load_model(name)
-    shapes = [tuple(w.shape) for w, _ in linear_relu_layers(model)]
-    dims = [n_in, *hidden, n_out]
-    assert shapes == [(dims[i + 1], dims[i]) for i in range(len(dims) - 1)]
-    assert type(model.policy).__name__ == "DQNPolicy"  # plain MlpPolicy, non-dueling
-    assert np.isclose(model.gamma, T.get_config(name).dqn["gamma"])
-
-
-def test_bench_compares_single_and_batched_env() -> None:
-    result = T.bench("collision-avoidance", steps=160)
-    assert result["n_envs_batched"] == T.get_config("collision-avoidance").n_envs > 1
-    assert result["single_steps_per_s"] > 0 and result["batched_steps_per_s"] > 0
-    assert np.isclose(
-        result["speedup"], result["batched_steps_per_s"] / result["single_steps_per_s"], rtol=0.02
-    )
-
-
-# ---------------------------------------------------------------------------- model cards
-
-
-def _card(name: str) -> dict:
-    return json.loads((T.MODELS_DIR / f"{T.get_config(name).stem}.json").read_text())
-
-
-@pytest.mark.parametrize("name", sorted(PAPER_ARCH))
-def test_card_describes_the_shipped_file(name: str) -> None:
-    import hashlib
-    from dataclasses import asdict
-
-    card = _card(name)
-    stem = T.get_config(name).stem
-    model_path = T.MODELS_DIR / f"{stem}.zip"
-    assert card["sha256"] == hashlib.sha256(model_path.read_bytes()).hexdigest()
-    assert card["config"] == json.loads(json.dumps(asdict(T.get_config(name))))
-    assert card["training"]["seed"] == T.get_config(name).seed
-    assert (T.MODELS_DIR / f"{stem}.md").read_text() == T.render_card(card)
-    assert (T.MODELS_DIR / f"{stem}_training_log.csv").is_file()
-    assert card["evaluation"]["seeds"] == [0, 1, 2, 3, 4]
-    assert card["evaluation"]["episodes_per_seed"] == 100
-
-
-def _recompute(name: str, perturbation: str, magnitude: float, eps: float, episodes: int):
-    from carrl.evaluate import sweep
-
-    grid = T.CARD_EVALUATION[name]
-    return sweep(
-        T.MODELS_DIR / f"{T.get_config(name).stem}.zip",
-        grid["env_id"],
-        [eps],
-        [(perturbation, magnitude)],
-        seeds=(0,),
-        episodes_per_seed=episodes,
-        cache=False,
-        progress=False,
-    )
-
-
-@pytest.mark.parametrize("name", sorted(PAPER_ARCH))
-def test_card_nominal_numbers_recomputed_exactly(name: str) -> None:
-    """No perturbation, eps = 0 is deterministic: seed 0's mean must match the card exactly."""
-    card = _card(name)
-    point = T.find_point(card, "none", 0.0, 0.0)
-    df = _recompute(name, "none", 0.0, 0.0, card["evaluation"]["episodes_per_seed"])
-    for metric in T.CARD_METRICS:
-        assert df[metric].astype(float).mean() == pytest.approx(point[metric]["per_seed"]["0"])
-
-
-@pytest.mark.parametrize("name", sorted(PAPER_ARCH))
-def test_card_perturbed_numbers_agree_within_confidence(name: str) -> None:
-    """A small fresh sample (seed 0, 20 episodes) under the card's perturbation, for the nominal
-    DQN and the largest CARRL eps, lies within 4 standard errors of the card's means."""
-    card = _card(name)
-    grid = T.CARD_EVALUATION[name]
-    kind, magnitudes = next((k, m) for k, m in grid["perturbations"].items() if k != "none")
-    n = 20
-    for eps in (0.0, max(grid["eps_values"])):
-        point = T.find_point(card, kind, magnitudes[0], eps)
-        df = _recompute(name, kind, magnitudes[0], eps, n)
-        for metric in T.CARD_METRICS:
-            values = df[metric].astype(float)
-            scale = 200.0 if name == "cartpole" else 1.25  # metric range, for a floor on std
-            if metric != "reward":
-                scale = 1.0
-            std = max(point[metric]["std"], 0.05 * scale)
-            assert abs(values.mean() - point[metric]["mean"]) <= 4 * std / np.sqrt(n), (
-                f"{metric} at eps={eps}: sample {values.mean():.3f}, card {point[metric]['mean']}"
-            )

@@ -1,0 +1,384 @@
+"""Model cards: what each trained model is, how it was trained and how it scores, generated.
+
+A card is a JSON file of numbers computed from the model archive (an evaluation sweep over the
+card's grid, ``CARD_EVALUATION``, with per-point means, bootstrap intervals and per-seed means)
+plus its markdown rendering; nothing in it is typed by hand. The JSON also records the archive's
+sha256, which ``carrl.models.load_model`` checks before it loads a shipped model.
+``carrl card NAME`` is the command line.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+import stable_baselines3
+import torch
+
+from carrl.evaluate import summarize, sweep
+from carrl.io import atomic_write_text, ensure_writable, sha256_file
+from carrl.models import SHIPPED, load_model, shipped
+from carrl.networks import linear_relu_layers
+from carrl.train import get_config
+
+__all__ = [
+    "BENCHMARK_KEYS",
+    "CARD_EVALUATION",
+    "CARD_METRICS",
+    "PAPER_OPPONENTS",
+    "card_points",
+    "find_point",
+    "render_card",
+    "render_markdown",
+    "write_card",
+]
+
+CARD_EVALUATION: dict[str, dict[str, Any]] = {
+    "cartpole": {
+        "env_id": SHIPPED["cartpole"].env_id,
+        "eps_values": [0.0, 0.01, 0.02, 0.05],
+        "perturbations": {"none": [0.0], "uniform": [0.25]},
+    },
+    "collision-avoidance": {
+        "env_id": SHIPPED["collision-avoidance"].env_id,
+        "eps_values": [0.0, 0.05, 0.1, 0.15, 0.2],
+        "perturbations": {"none": [0.0], "fgst": [0.23], "uniform": [0.55]},
+    },
+}
+"""The grid each model card reports (the quality bar's points), run by ``carrl.evaluate.sweep``."""
+
+CARD_METRICS = ("reward", "reached_goal", "collided")
+PAPER_OPPONENTS = ("static", "noncoop", "orca")  # the quality bar's opponents
+
+
+def card_points(df: pd.DataFrame, seed: int = 0) -> list[dict[str, Any]]:
+    """Per grid point (and per opponent): mean, 95 % bootstrap CI, std and per-seed means."""
+    groups = [("all", df)]
+    if df["opponent"].nunique() > 1:
+        groups += [(str(o), g) for o, g in df.groupby("opponent", sort=True)]
+        paper = df[df["opponent"].isin(PAPER_OPPONENTS)]
+        if len(paper) and paper["opponent"].nunique() < df["opponent"].nunique():
+            groups.append(("+".join(PAPER_OPPONENTS), paper))
+    points = []
+    by = ["perturbation", "magnitude", "eps"]
+    for opponent, group in groups:
+        summary = summarize(group, by=by, metrics=CARD_METRICS, seed=seed)
+        for _, row in summary.iterrows():
+            key = {k: row[k] for k in by}
+            sel = group[
+                (group["perturbation"] == key["perturbation"])
+                & (group["magnitude"] == key["magnitude"])
+                & (group["eps"] == key["eps"])
+            ]
+            point: dict[str, Any] = {
+                "perturbation": str(key["perturbation"]),
+                "magnitude": float(key["magnitude"]),
+                "eps": float(key["eps"]),
+                "opponent": opponent,
+                "n": int(row["n"]),
+            }
+            for m in CARD_METRICS:
+                values = sel[m].to_numpy(dtype=np.float64)
+                point[m] = {
+                    "mean": float(row[f"{m}_mean"]),
+                    "ci95": [float(row[f"{m}_lo"]), float(row[f"{m}_hi"])],
+                    "std": float(values.std(ddof=1)) if len(values) > 1 else 0.0,
+                    "per_seed": {
+                        str(k): float(v) for k, v in sel.groupby("seed")[m].mean().items()
+                    },
+                }
+            points.append(point)
+    return points
+
+
+def find_point(
+    card: dict[str, Any], perturbation: str, magnitude: float, eps: float, opponent: str = "all"
+) -> dict[str, Any]:
+    """The card entry of one grid point, or ``KeyError`` naming it."""
+    for point in card["evaluation"]["points"]:
+        if (
+            point["perturbation"] == perturbation
+            and np.isclose(point["magnitude"], magnitude)
+            and np.isclose(point["eps"], eps)
+            and point["opponent"] == opponent
+        ):
+            return point
+    raise KeyError(f"no card point {perturbation}/{magnitude}/eps={eps}/{opponent}")
+
+
+BENCHMARK_KEYS = (
+    "steps", "n_envs_batched", "single_steps_per_s", "batched_steps_per_s", "speedup"
+)
+"""What a card's benchmark section needs (``benchmarks/bench_train.py --json`` writes them)."""
+
+
+def _checked_benchmark(benchmark: Mapping[str, Any] | None) -> dict[str, Any] | None:
+    if benchmark is None:
+        return None
+    if not isinstance(benchmark, Mapping):
+        raise TypeError(f"benchmark must be a mapping, got {type(benchmark).__name__}")
+    missing = [key for key in BENCHMARK_KEYS if key not in benchmark]
+    if missing:
+        raise ValueError(f"benchmark lacks {missing}; expected the keys {list(BENCHMARK_KEYS)}")
+    return {key: benchmark[key] for key in BENCHMARK_KEYS}
+
+
+def write_card(
+    name: str,
+    models_dir: str | os.PathLike[str] | None = None,
+    seeds: Sequence[int] = (0, 1, 2, 3, 4),
+    episodes_per_seed: int = 100,
+    benchmark: Mapping[str, Any] | None = None,
+) -> Path:
+    """Evaluate the model in ``models_dir`` with ``sweep`` and write its card (JSON + markdown).
+
+    ``models_dir``: the shipped models (default, package data) or a run folder of ``train``. The
+    JSON holds every number of the card (the test suite recomputes them from the shipped zip),
+    including the archive's sha256 that ``carrl.models.load_model`` checks; the markdown is
+    rendered from it. ``benchmark``: the training-speed measurement of
+    ``benchmarks/bench_train.py`` to show (``BENCHMARK_KEYS``), or None for no such section.
+    """
+    config = get_config(name)
+    paths = shipped(name).files(models_dir)
+    benchmark = _checked_benchmark(benchmark)
+    ensure_writable(paths.folder)
+    model = load_model(paths.model)
+    record = json.loads(paths.record.read_text()) if paths.record.is_file() else None
+    grid = CARD_EVALUATION[name]
+    df = sweep(
+        paths.model,
+        grid["env_id"],
+        grid["eps_values"],
+        grid["perturbations"],
+        seeds=tuple(seeds),
+        episodes_per_seed=episodes_per_seed,
+        cache=False,
+        progress=False,
+    )
+    card = {
+        "model": paths.model.name,
+        "sha256": sha256_file(paths.model),
+        "config": asdict(config),
+        "architecture": [[int(w.shape[1]), int(w.shape[0])] for w, _ in linear_relu_layers(model)],
+        "training": record,
+        "benchmark": benchmark,
+        "evaluation": {
+            "function": "carrl.evaluate.sweep",
+            **grid,
+            "seeds": [int(s) for s in seeds],
+            "episodes_per_seed": int(episodes_per_seed),
+            "method": "crown",
+            "p": "inf",
+            "points": card_points(df),
+        },
+        "versions": {
+            "stable_baselines3": stable_baselines3.__version__,
+            "torch": torch.__version__,
+            "gymnasium": gym.__version__,
+        },
+    }
+    atomic_write_text(paths.card, json.dumps(card, indent=1) + "\n")
+    return render_markdown(name, models_dir)
+
+
+def render_markdown(name: str, models_dir: str | os.PathLike[str] | None = None) -> Path:
+    """Rewrite the markdown card of ``name`` from its JSON (no evaluation), return its path.
+
+    For a change of the card's wording: the numbers stay those of the last evaluation.
+    """
+    paths = shipped(name).files(models_dir)
+    if not paths.card.is_file():
+        raise FileNotFoundError(f"no card to render at {paths.card}; run `carrl card {name}`")
+    atomic_write_text(paths.card_markdown, render_card(json.loads(paths.card.read_text())))
+    return paths.card_markdown
+
+
+def _fmt(stat: dict[str, Any], percent: bool, digits: int) -> str:
+    scale = 100.0 if percent else 1.0
+    lo, hi = (v * scale for v in stat["ci95"])
+    return f"{stat['mean'] * scale:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def _table(
+    points: list[dict[str, Any]], metrics: Sequence[str], percent: set[str], cartpole: bool
+) -> list[str]:
+    goal, collision = ("balanced 200 %", "fell %") if cartpole else ("goal %", "collision %")
+    lines = [
+        f"| perturbation | magnitude | eps | opponent | n | reward | {goal} | {collision} |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for point in sorted(points, key=lambda p: (p["perturbation"] != "none", p["magnitude"])):
+        cells = [
+            point["perturbation"],
+            f"{point['magnitude']:g}",
+            f"{point['eps']:g}",
+            point["opponent"],
+            str(point["n"]),
+        ] + [_fmt(point[m], m in percent, 1 if cartpole or m in percent else 3) for m in metrics]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def _quality_lines(card: dict[str, Any]) -> list[str]:
+    """The quality bar, checked against the card's own numbers (pass or miss, stated)."""
+
+    def mean(kind: str, mag: float, eps: float, metric: str, opponent: str = "all") -> float:
+        return find_point(card, kind, mag, eps, opponent)[metric]["mean"]
+
+    def mark(ok: bool) -> str:
+        return "met" if ok else "**not met**"
+
+    if card["config"]["env"] == "cartpole":
+        nominal = mean("none", 0, 0, "reward")
+        noisy = mean("uniform", 0.25, 0, "reward")
+        lines = [f"- Nominal reward >= 195 (paper 199): {nominal:.1f}, {mark(nominal >= 195)}."]
+        lines.append(
+            f"- Under uniform noise sigma = 0.25 (paper 141): {noisy:.1f}, a drop of "
+            f"{nominal - noisy:.1f}."
+        )
+        for eps in card["evaluation"]["eps_values"][1:]:
+            robust = mean("uniform", 0.25, eps, "reward")
+            share = (robust - noisy) / (nominal - noisy) if nominal > noisy else float("nan")
+            lines.append(
+                f"- CARRL eps = {eps:g} under that noise: {robust:.1f} "
+                f"({100 * share:+.0f} % of the "
+                "loss recovered" + ("; paper: 180" if eps == 0.05 else "") + ")."
+            )
+        return lines
+    paper = "+".join(PAPER_OPPONENTS)
+    goal = mean("none", 0, 0, "reached_goal", paper)
+    coll = mean("none", 0, 0, "collided", paper)
+    eps_values = card["evaluation"]["eps_values"]
+    attacked = [mean("fgst", 0.23, e, "collided") for e in eps_values]
+    falls = all(b <= a for a, b in zip(attacked, attacked[1:], strict=False))
+    return [
+        f"- No perturbation, {paper}: goal rate {100 * goal:.1f} % (>= 90 %), collision rate "
+        f"{100 * coll:.1f} % (<= 5 %): {mark(goal >= 0.9 and coll <= 0.05)}.",
+        f"- FGST eps_adv = 0.23 m raises the nominal collision rate from "
+        f"{100 * mean('none', 0, 0, 'collided'):.1f} % to {100 * attacked[0]:.1f} %.",
+        "- CARRL collision rate under that attack for eps = "
+        + ", ".join(f"{e:g}" for e in eps_values)
+        + ": "
+        + ", ".join(f"{100 * a:.1f} %" for a in attacked)
+        + f"; falls with eps (paper Fig. 3): {mark(falls and attacked[-1] < attacked[0])}.",
+    ]
+
+
+def render_card(card: dict[str, Any]) -> str:
+    """The markdown model card for ``card`` (the dict ``write_card`` stores as JSON)."""
+    config = card["config"]
+    record = card["training"] or {}
+    lines = [
+        f"# Model card: `{card['model']}`",
+        "",
+        f"Nominal SB3 DQN (`MlpPolicy`, non-dueling) for the **{config['name']}** domain, the "
+        "network CARRL defends. Every number below is generated by "
+        f"`carrl card {config['name']}` from the shipped files; the "
+        f"machine-readable copy is `{Path(card['model']).stem}.json` (the test suite recomputes "
+        "a sample of it).",
+        "",
+        f"- File: `carrl/data/models/{card['model']}` (package data), sha256 "
+        f"`{card['sha256'][:16]}...` (checked by `carrl.models.load_model`)",
+        "- Architecture (in -> out per Linear layer, ReLU between): "
+        + ", ".join(f"{a}->{b}" for a, b in card["architecture"]),
+        f"- Versions: SB3 {card['versions']['stable_baselines3']}, torch "
+        f"{card['versions']['torch']}, gymnasium {card['versions']['gymnasium']}",
+        "",
+        "## Training",
+        "",
+        f"- Config `{config['name']}` (`carrl.train.CONFIGS`), seed {record.get('seed', '?')}, "
+        f"{record.get('total_timesteps', '?')} steps, {config['n_envs']} env(s) at once.",
+        f"- {config['notes']}",
+        "- DQN keyword arguments: "
+        + ", ".join(f"`{k}={v}`" for k, v in config["dqn"].items())
+        + f", `net_arch={list(config['net_arch'])}`.",
+    ]
+    if record:
+        machine = record.get("machine", {})
+        lines.append(
+            f"- Wall time of the full run on this machine: {record['wall_time_s']:.0f} s "
+            f"({record['steps_per_s']:.0f} steps/s; {machine.get('cpu_count')} CPU cores "
+            f"shared, {machine.get('torch_threads')} torch thread, {machine.get('processor')})."
+        )
+        selection = record.get("selection")
+        if selection:
+            lines.append(
+                f"- Checkpoint selection: the greedy policy was scored every "
+                f"{selection['every']} steps on {selection['episodes']} held-out episodes "
+                f"(seed {selection['seed']}, not an evaluation seed); the shipped weights are "
+                f"those of step {selection['best_step']} (score {selection['best_score']:.3g})."
+            )
+        lines.append(f"- Per-episode training log: `{Path(card['model']).stem}_training_log.csv`.")
+    bench_result = card.get("benchmark")
+    if bench_result:
+        lines += [
+            "",
+            "## Benchmark: training steps per second",
+            "",
+            f"Measured side by side by `benchmarks/bench_train.py` over {bench_result['steps']} "
+            "steps each, same updates per transition, learning from the first step:",
+            "",
+            "| env | steps/s |",
+            "| --- | --- |",
+            f"| single (1 env) | {bench_result['single_steps_per_s']:.0f} |",
+            f"| batched ({bench_result['n_envs_batched']} envs) | "
+            f"{bench_result['batched_steps_per_s']:.0f} |",
+            "",
+            f"Speed-up of the batched env: {bench_result['speedup']:.2f} x.",
+        ]
+        if record and bench_result["n_envs_batched"] > 1:
+            estimate = record["total_timesteps"] / bench_result["single_steps_per_s"]
+            lines.append(
+                f"The full run would take about {estimate:.0f} s with the single env "
+                f"(estimated from that rate) against {record['wall_time_s']:.0f} s measured."
+            )
+    evaluation = card["evaluation"]
+    percent = {"reached_goal", "collided"}
+    cartpole = config["env"] == "cartpole"
+    lines += [
+        "",
+        "## Evaluation",
+        "",
+        f"`carrl.evaluate.sweep` on `{evaluation['env_id']}`, seeds {evaluation['seeds']} x "
+        f"{evaluation['episodes_per_seed']} episodes per point, CARRL with CROWN bounds, L_inf "
+        "ball; `eps = 0` is the nominal DQN. Means with 95 % bootstrap intervals; goal and "
+        "collision rates in %."
+        + ("" if cartpole else " Noise, attacks and CARRL's `eps` act on the other agent's "
+           "sensed position (`carrl.envs.SENSED_POSITION`: `p_par`, `p_orth` and the gap "
+           "`dist_to_other` computed from them)."),
+        "",
+    ]
+    points = evaluation["points"]
+    nominal = [p for p in points if p["perturbation"] == "none" and p["eps"] == 0]
+    multi = len(nominal) > 1
+    if multi:
+        lines += ["### Nominal DQN, no perturbation, per opponent", ""]
+        lines += _table(nominal, CARD_METRICS, percent, cartpole)
+        lines += ["", "### Perturbations and CARRL", ""]
+    shown = {"all", "+".join(PAPER_OPPONENTS)}
+    lines += _table([p for p in points if p["opponent"] in shown], CARD_METRICS, percent, cartpole)
+    lines += [
+        "",
+        "Per-opponent rows of every grid point, per-seed means and standard deviations are in "
+        "the JSON file.",
+    ]
+    lines += ["", "## Quality bar", "", *_quality_lines(card)]
+    lines += [
+        "",
+        "## Reproduce",
+        "",
+        "```bash",
+        f"carrl train {config['name']}           # a run into the user cache (make train)",
+        f"carrl train {config['name']} --ship    # retrain over the shipped model (make ship)",
+        f"carrl card {config['name']}            # re-evaluates and rewrites this card",
+        "```",
+        "",
+    ]
+    return "\n".join(lines)

@@ -1,0 +1,255 @@
+"""The ``carrl`` command (also ``python -m carrl``): what users do, one subcommand each.
+
+    carrl train NAME [--seed S] [--steps N] [--out DIR | --ship]   train a DQN (a run folder)
+    carrl card NAME [--folder DIR] [--benchmark JSON]               evaluate, write the model card
+    carrl sweep MODEL --eps 0 0.1 --perturbation fgst:0.23 ...      an evaluation grid to CSV
+    carrl record OUT.rrd [--eps 0.1] [--noise 0.2] ...              one episode to a rerun file
+
+Thin on purpose: argument parsing and calls into the package modules, nothing else. Each
+subcommand is one ``_add_*`` function registering its parser and the call it makes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import pandas as pd
+
+from carrl.attacks import UniformNoise
+from carrl.cards import render_markdown, write_card
+from carrl.defense import CARRLPolicy, eps_vector
+from carrl.envs import OBS_NAMES, OPPONENTS, SENSED_POSITION, test_cases
+from carrl.evaluate import ENV_IDS, rollout, summarize, sweep
+from carrl.io import atomic_write
+from carrl.models import SHIPPED, load_model
+from carrl.recording import record_rollout
+from carrl.train import CONFIGS, train
+
+__all__ = ["main"]
+
+SUMMARY_METRICS = ("reward", "reached_goal", "collided")
+
+
+def _add_train(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "train",
+        help="train a DQN from a named config",
+        description="Train a DQN from a named config (the paper's hyperparameters). The "
+        "model, its per-episode log and a JSON record go to a new run folder in the user cache "
+        "(or --out); --ship writes over the shipped model in the package data instead.",
+    )
+    parser.add_argument("name", choices=sorted(CONFIGS), help="training config")
+    parser.add_argument("--seed", type=int, default=None, help="default: the config's seed")
+    parser.add_argument("--steps", type=int, default=None, help="default: the config's steps")
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--out", default=None, help="output folder (default: a new run folder)")
+    where.add_argument(
+        "--ship", action="store_true", help="write into the package data over the shipped model"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.set_defaults(run=_train)
+
+
+def _train(args: argparse.Namespace) -> None:
+    result = train(
+        args.name,
+        seed=args.seed,
+        steps=args.steps,
+        out=args.out,
+        progress_bar=not args.no_progress,
+        ship=args.ship,
+    )
+    print(
+        f"{result.config.name}: {result.total_timesteps} steps in {result.wall_time_s:.1f} s "
+        f"({result.steps_per_s:.0f} steps/s) -> {result.model_path}"
+    )
+    if args.ship:
+        print(
+            f"shipped into the package data ({result.model_path.parent}); its card is stale and "
+            f"the shipped name will not load until `carrl card {args.name}` rewrites the card"
+        )
+
+
+def _add_card(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "card",
+        help="evaluate a model and write its model card",
+        description="Evaluate a trained model on its card's grid (carrl.evaluate.sweep) and "
+        "write the card (JSON + markdown) beside it: the shipped model by default.",
+    )
+    parser.add_argument("name", choices=sorted(SHIPPED), help="model name")
+    parser.add_argument(
+        "--folder", default=None, help="folder with the model (default: the shipped models)"
+    )
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    parser.add_argument("--episodes", type=int, default=100, help="episodes per seed and point")
+    parser.add_argument(
+        "--benchmark",
+        default=None,
+        help="JSON of benchmarks/bench_train.py --json, shown in the card",
+    )
+    parser.add_argument(
+        "--markdown-only",
+        action="store_true",
+        help="re-render the markdown from the card's JSON, without evaluating",
+    )
+    parser.set_defaults(run=_card)
+
+
+def _card(args: argparse.Namespace) -> None:
+    if args.markdown_only:
+        print(render_markdown(args.name, args.folder))
+        return
+    benchmark = None
+    if args.benchmark is not None:
+        benchmark = json.loads(Path(args.benchmark).read_text())
+    print(write_card(args.name, args.folder, args.seeds, args.episodes, benchmark=benchmark))
+
+
+def _perturbation(text: str) -> tuple[str, float]:
+    """``KIND:MAGNITUDE`` (``uniform:0.3``, ``fgst:0.23``, ``pgd:0.1``) or ``none``."""
+    kind, _, magnitude = text.partition(":")
+    if kind == "none" and not magnitude:
+        return ("none", 0.0)
+    try:
+        return (kind, float(magnitude))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected KIND:MAGNITUDE (e.g. fgst:0.23) or none, got {text!r}"
+        ) from None
+
+
+def _add_sweep(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "sweep",
+        help="evaluate CARRL over a grid (eps x perturbation x seed x episode)",
+        description="Run carrl.evaluate.sweep on a shipped model or an SB3 .zip, print means "
+        "with 95 % bootstrap intervals per grid point and optionally write every episode's row.",
+    )
+    parser.add_argument("model", help=f"shipped model {sorted(SHIPPED)} or a path to a .zip")
+    parser.add_argument("--env", choices=ENV_IDS, default=None, help="default: the model's")
+    parser.add_argument("--eps", type=float, nargs="+", default=[0.0], help="CARRL radii")
+    parser.add_argument(
+        "--perturbation",
+        type=_perturbation,
+        nargs="+",
+        default=[("none", 0.0)],
+        help="KIND:MAGNITUDE ... with KIND uniform, fgst or pgd; or none (the default)",
+    )
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    parser.add_argument("--episodes", type=int, default=100, help="episodes per seed and point")
+    parser.add_argument("--opponent", choices=sorted(OPPONENTS), default=None)
+    parser.add_argument("--method", choices=("ibp", "fast-lin", "crown"), default="crown")
+    parser.add_argument("--out", default=None, help="write the rows to a .csv or .parquet file")
+    parser.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
+    parser.set_defaults(run=_sweep)
+
+
+def _write_rows(df: pd.DataFrame, path: Path) -> None:
+    writers: dict[str, Callable[[Path], None]] = {
+        ".csv": lambda tmp: df.to_csv(tmp, index=False),
+        ".parquet": lambda tmp: df.to_parquet(tmp, index=False),
+    }
+    if path.suffix not in writers:
+        raise ValueError(f"--out must end in .csv or .parquet, got {path.name!r}")
+    atomic_write(path, writers[path.suffix])
+
+
+def _sweep(args: argparse.Namespace) -> None:
+    if args.env is None and args.model not in SHIPPED:
+        raise ValueError(f"--env is needed for a model file ({args.model}); one of {ENV_IDS}")
+    env_id = args.env or SHIPPED[args.model].env_id
+    df = sweep(
+        args.model,
+        env_id,
+        args.eps,
+        args.perturbation,
+        seeds=args.seeds,
+        episodes_per_seed=args.episodes,
+        opponent=args.opponent,
+        method=args.method,
+        cache=not args.no_cache,
+    )
+    if args.out is not None:
+        _write_rows(df, Path(args.out))
+    by = ["perturbation", "magnitude", "eps"]
+    print(summarize(df, by=by, metrics=SUMMARY_METRICS).to_string(index=False))
+    if args.out is not None:
+        print(f"{len(df)} episodes -> {args.out}")
+
+
+def _add_record(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "record",
+        help="record one collision-avoidance episode to a rerun .rrd file",
+        description="Drive one test case with the DQN (--eps 0) or CARRL (--eps > 0), "
+        "optionally under uniform noise on the other agent's sensed position, and write the "
+        "episode to a rerun recording (view it with `rerun FILE.rrd`).",
+    )
+    parser.add_argument("out", help="the .rrd file to write")
+    parser.add_argument("--model", default="collision-avoidance", help="shipped name or .zip")
+    parser.add_argument("--eps", type=float, default=0.0, help="CARRL radius (m); 0: the DQN")
+    parser.add_argument("--noise", type=float, default=0.0, help="uniform noise sigma (m)")
+    parser.add_argument("--opponent", choices=sorted(OPPONENTS), default="noncoop")
+    parser.add_argument("--seed", type=int, default=0, help="test-case and noise seed")
+    parser.add_argument("--case", type=int, default=0, help="index of the case among the seed's")
+    parser.set_defaults(run=_record)
+
+
+def _record(args: argparse.Namespace) -> None:
+    if args.case < 0:
+        raise ValueError(f"--case must be >= 0, got {args.case}")
+    model = load_model(args.model)
+    eps = eps_vector(args.eps, len(OBS_NAMES), SENSED_POSITION)
+    policy = CARRLPolicy(model, eps) if args.eps > 0 else model
+    noise = UniformNoise(args.noise, SENSED_POSITION, seed=args.seed) if args.noise > 0 else None
+    cases = test_cases(args.case + 1, seed=args.seed, opponent=args.opponent)[args.case :]
+    runs = rollout(policy, cases, args.opponent, noise, seed=args.seed)
+    path = record_rollout(args.out, runs, 0, eps=eps, bounds=args.eps > 0)
+    (episode,) = runs.episodes([0])
+    steps = int(runs.steps[0])
+    print(f"{episode.outcome} after {steps} steps against {episode.opponent} -> {path}")
+
+
+REGISTRARS: list[Callable[[argparse._SubParsersAction], None]] = [
+    _add_train,
+    _add_card,
+    _add_sweep,
+    _add_record,
+]
+"""One function per subcommand, in ``--help`` order; more commands (tune, study) go here."""
+
+USER_ERRORS = (ValueError, FileNotFoundError, PermissionError)
+"""Errors that report bad input or a missing file: shown as one line, not a traceback."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``carrl`` argument parser with every registered subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="carrl",
+        description="CARRL (certified adversarial robustness for deep RL): train DQNs, write "
+        "their model cards, run evaluation sweeps and record episodes. "
+        "`carrl COMMAND --help` describes each command.",
+    )
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for register in REGISTRARS:
+        register(commands)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``carrl`` command; bad input prints one error line and returns 2.
+
+    Unparsable arguments and ``--help`` exit through argparse (``SystemExit``), as usual.
+    """
+    args = build_parser().parse_args(argv)
+    try:
+        args.run(args)
+    except USER_ERRORS as error:
+        print(f"carrl {args.command}: error: {error}", file=sys.stderr)
+        return 2
+    return 0

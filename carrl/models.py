@@ -1,0 +1,175 @@
+"""The shipped DQN models: where their files are, and ``load_model`` with its checks.
+
+The two trained models CARRL defends ship as package data (``carrl/data/models/``, located with
+``importlib.resources``), each beside its model card. A shipped model is only loaded when its
+file is the one the card describes: the card's sha256 is checked on every load, so a model
+retrained over the shipped one (``carrl train NAME --ship``) cannot be used with a stale card.
+
+The file names of one model (archive, training log and record, card) are defined here once
+(``ModelFiles``); training and the cards write them, this module reads them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+from dataclasses import dataclass
+from importlib.resources import files
+from pathlib import Path
+
+from stable_baselines3 import DQN
+
+from carrl.io import sha256_file
+
+__all__ = [
+    "MODELS_DIR",
+    "SHIPPED",
+    "ModelFiles",
+    "ShippedModel",
+    "load_model",
+    "model_path",
+    "shipped",
+    "verify_shipped",
+]
+
+
+def _package_folder(*parts: str) -> Path:
+    """A folder of the installed package's data, as a file system path (SB3 loads from paths)."""
+    resource = files("carrl").joinpath(*parts)
+    if not isinstance(resource, Path):  # e.g. a zipped install: SB3 and the cards need files
+        raise RuntimeError(f"carrl's package data is not on the file system ({resource!r})")
+    return resource
+
+
+MODELS_DIR = _package_folder("data", "models")
+"""The shipped models and their cards (package data, ``carrl/data/models``)."""
+
+
+@dataclass(frozen=True)
+class ModelFiles:
+    """The files of one trained model in ``folder``: what ``train`` and the cards write."""
+
+    folder: Path
+    stem: str
+
+    @property
+    def model(self) -> Path:
+        """The SB3 ``DQN`` archive."""
+        return self.folder / f"{self.stem}.zip"
+
+    @property
+    def log(self) -> Path:
+        """Per-episode training log (CSV)."""
+        return self.folder / f"{self.stem}_training_log.csv"
+
+    @property
+    def record(self) -> Path:
+        """The JSON record of the training run (config, seed, wall time, selection)."""
+        return self.folder / f"{self.stem}_training.json"
+
+    @property
+    def card(self) -> Path:
+        """The model card's numbers (JSON); its ``sha256`` names the archive it describes."""
+        return self.folder / f"{self.stem}.json"
+
+    @property
+    def card_markdown(self) -> Path:
+        """The model card rendered as markdown."""
+        return self.folder / f"{self.stem}.md"
+
+
+@dataclass(frozen=True)
+class ShippedModel:
+    """One shipped model: its name (also its training config's), file stem and environment."""
+
+    name: str
+    stem: str
+    env_id: str
+
+    def files(self, folder: str | os.PathLike[str] | None = None) -> ModelFiles:
+        """Its files in ``folder`` (default: the package data, ``MODELS_DIR``)."""
+        return ModelFiles(MODELS_DIR if folder is None else Path(folder), self.stem)
+
+
+SHIPPED: dict[str, ShippedModel] = {
+    "cartpole": ShippedModel("cartpole", "cartpole_dqn", "CartPole-v1"),
+    "collision-avoidance": ShippedModel(
+        "collision-avoidance", "collision_avoidance_dqn", "carrl/CollisionAvoidance-v0"
+    ),
+}
+"""The shipped models by name."""
+
+
+def shipped(name: str) -> ShippedModel:
+    """The shipped model ``name``, or ``ValueError`` listing the known names."""
+    if not isinstance(name, str) or name not in SHIPPED:
+        raise ValueError(f"unknown shipped model {name!r}; known models: {sorted(SHIPPED)}")
+    return SHIPPED[name]
+
+
+def _remedy(name: str) -> str:
+    return (
+        f"retrain and ship it with `carrl train {name} --ship` (or `make ship`), then re-card it "
+        f"with `carrl card {name}`; a card alone is rewritten by `carrl card {name}`"
+    )
+
+
+def verify_shipped(name: str) -> Path:
+    """Check that shipped model ``name``'s archive is the file its card describes; return its path.
+
+    Raises ``FileNotFoundError`` when the archive or card is missing and ``ValueError`` naming
+    both digests when the archive's sha256 differs from the card's.
+    """
+    paths = shipped(name).files()
+    if not paths.model.is_file():
+        raise FileNotFoundError(
+            f"shipped model {name!r} not found at {paths.model}; {_remedy(name)}"
+        )
+    if not paths.card.is_file():
+        raise FileNotFoundError(
+            f"the card of shipped model {name!r} is missing ({paths.card}); "
+            f"write it with `carrl card {name}`"
+        )
+    try:
+        expected = json.loads(paths.card.read_text())["sha256"]
+    except (ValueError, KeyError, TypeError) as error:
+        raise ValueError(f"{paths.card} is not a model card with a sha256: {error}") from error
+    actual = sha256_file(paths.model)
+    if actual != expected:
+        raise ValueError(
+            f"shipped model {name!r} does not match its card: {paths.model.name} has sha256 "
+            f"{actual}, the card {paths.card.name} describes {expected}; {_remedy(name)}"
+        )
+    return paths.model
+
+
+def model_path(name_or_path: str | os.PathLike[str]) -> Path:
+    """The archive of a shipped model name (not verified) or the given path, as a ``Path``."""
+    if isinstance(name_or_path, str) and name_or_path in SHIPPED:
+        return SHIPPED[name_or_path].files().model
+    if isinstance(name_or_path, str | os.PathLike):
+        return Path(name_or_path)
+    raise TypeError(f"expected a model name or a path, got {type(name_or_path).__name__}")
+
+
+def load_model(name_or_path: str | os.PathLike[str]) -> DQN:
+    """Load a shipped model by name (``"cartpole"``), checked against its card, or any SB3 zip.
+
+    Raises ``FileNotFoundError`` for a missing file (for a shipped model, saying how to make it),
+    ``ValueError`` for a shipped archive that is not the one its card describes and for a file
+    that is not a readable SB3 DQN archive, ``TypeError`` for neither a name nor a path.
+    """
+    if isinstance(name_or_path, str) and name_or_path in SHIPPED:
+        path = verify_shipped(name_or_path)
+    else:
+        path = model_path(name_or_path)
+        if not path.is_file():
+            hint = f" (shipped model names: {sorted(SHIPPED)})" if not path.suffix else ""
+            raise FileNotFoundError(f"model file not found: {path}{hint}")
+    if not zipfile.is_zipfile(path):
+        raise ValueError(f"{path} is not an SB3 model archive (not a valid zip file)")
+    try:
+        return DQN.load(path, device="cpu")
+    except Exception as error:  # SB3 raises assorted errors for damaged archives
+        raise ValueError(f"{path} is not a loadable SB3 DQN model: {error}") from error
