@@ -79,7 +79,7 @@ class TrainConfig:
     dqn: dict[str, Any]
     n_envs: int = 1
     env_kwargs: dict[str, Any] = field(default_factory=dict)
-    seed: int = 0  # the seed of the shipped model; `make train` reproduces it
+    seed: int = 0  # the seed of the shipped model; `carrl train NAME --ship` reproduces it
     select_every: int = 0  # > 0: score the greedy policy every this many steps, keep the best
     select_episodes: int = 20  # episodes per selection score (held-out seeds, not 0-4)
     notes: str = ""

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import asdict
 from pathlib import Path
 
@@ -91,13 +90,8 @@ def test_card_perturbed_numbers_agree_within_confidence(name: str) -> None:
             )
 
 
-def test_ship_then_card_makes_the_shipped_name_load_again(
-    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
-) -> None:
+def test_ship_then_card_makes_the_shipped_name_load_again(shipped_copy: Path) -> None:
     """The release cycle on a copy of the package data: retrain over it, re-card, load."""
-    folder = tmp_path / "models"
-    shutil.copytree(M.MODELS_DIR, folder)
-    monkeypatch.setattr(M, "MODELS_DIR", folder)
     train("cartpole", seed=1, steps=300, ship=True)
     with pytest.raises(ValueError, match="does not match its card"):
         M.load_model("cartpole")

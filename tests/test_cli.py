@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -53,12 +52,13 @@ def test_train_into_a_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str])
 
 
 def test_train_defaults_to_a_run_folder_and_ship_says_so(
-    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    monkeypatch: pytest.MonkeyPatch,
+    tmp_path: Path,
+    shipped_copy: Path,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
     monkeypatch.setenv("CARRL_CACHE_DIR", str(tmp_path / "cache"))
-    folder = tmp_path / "models"
-    shutil.copytree(M.MODELS_DIR, folder)
-    monkeypatch.setattr(M, "MODELS_DIR", folder)
+    folder = shipped_copy
     before = (folder / "cartpole_dqn.zip").read_bytes()
     assert main(["train", "cartpole", "--steps", "300", "--no-progress"]) == 0
     (run,) = (tmp_path / "cache" / "runs").iterdir()
@@ -84,11 +84,9 @@ def test_train_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> 
 
 
 def test_card_markdown_only_rewrites_the_markdown(
-    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    shipped_copy: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    folder = tmp_path / "models"
-    shutil.copytree(M.MODELS_DIR, folder)
-    monkeypatch.setattr(M, "MODELS_DIR", folder)
+    folder = shipped_copy
     (folder / "cartpole_dqn.md").write_text("edited by hand")
     assert main(["card", "cartpole", "--markdown-only"]) == 0
     assert (folder / "cartpole_dqn.md").read_bytes() == (

@@ -19,15 +19,6 @@ from carrl.train import get_config
 PAPER_ARCH = {"cartpole": (4, [4, 4], 2), "collision-avoidance": (11, [64, 64], 11)}
 
 
-@pytest.fixture
-def shipped_copy(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
-    """A copy of the shipped models' folder, made the package's for this test."""
-    folder = tmp_path / "models"
-    shutil.copytree(M.MODELS_DIR, folder)
-    monkeypatch.setattr(M, "MODELS_DIR", folder)
-    return folder
-
-
 def test_models_are_package_data() -> None:
     package = Path(carrl.__file__).resolve().parent
     assert M.MODELS_DIR.resolve() == package / "data" / "models"

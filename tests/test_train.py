@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import csv
 import json
-import shutil
 import tempfile
 from dataclasses import replace
 from pathlib import Path
@@ -135,11 +134,9 @@ def test_default_output_is_a_new_run_folder_in_the_cache(
 
 
 def test_ship_writes_into_the_package_data_and_stales_the_card(
-    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+    shipped_copy: Path, tmp_path: Path
 ) -> None:
-    folder = tmp_path / "models"
-    shutil.copytree(M.MODELS_DIR, folder)
-    monkeypatch.setattr(M, "MODELS_DIR", folder)
+    folder = shipped_copy
     result = T.train("cartpole", seed=1, steps=300, ship=True)
     assert result.model_path == folder / "cartpole_dqn.zip"
     assert result.record_path == folder / "cartpole_dqn_training.json"
