@@ -24,7 +24,7 @@ import torch
 
 from carrl.evaluate import summarize, sweep
 from carrl.io import atomic_write_text, ensure_writable, sha256_file
-from carrl.models import SHIPPED, load_model, shipped
+from carrl.models import SHIPPED, ModelFiles, load_model, shipped, shipping_folder
 from carrl.networks import linear_relu_layers
 from carrl.train import get_config
 
@@ -130,6 +130,16 @@ def _checked_benchmark(benchmark: Mapping[str, Any] | None) -> dict[str, Any] | 
     return {key: benchmark[key] for key in BENCHMARK_KEYS}
 
 
+def _writable_files(name: str, models_dir: str | os.PathLike[str] | None) -> ModelFiles:
+    """Model ``name``'s files in ``models_dir`` (default: the shipped ones), checked writable."""
+    paths = shipped(name).files(models_dir)
+    if models_dir is None:
+        shipping_folder()
+    else:
+        ensure_writable(paths.folder)
+    return paths
+
+
 def write_card(
     name: str,
     models_dir: str | os.PathLike[str] | None = None,
@@ -146,9 +156,8 @@ def write_card(
     ``benchmarks/bench_train.py`` to show (``BENCHMARK_KEYS``), or None for no such section.
     """
     config = get_config(name)
-    paths = shipped(name).files(models_dir)
+    paths = _writable_files(name, models_dir)
     benchmark = _checked_benchmark(benchmark)
-    ensure_writable(paths.folder)
     model = load_model(paths.model)
     record = json.loads(paths.record.read_text()) if paths.record.is_file() else None
     grid = CARD_EVALUATION[name]
@@ -193,7 +202,7 @@ def render_markdown(name: str, models_dir: str | os.PathLike[str] | None = None)
 
     For a change of the card's wording: the numbers stay those of the last evaluation.
     """
-    paths = shipped(name).files(models_dir)
+    paths = _writable_files(name, models_dir)
     if not paths.card.is_file():
         raise FileNotFoundError(f"no card to render at {paths.card}; run `carrl card {name}`")
     atomic_write_text(paths.card_markdown, render_card(json.loads(paths.card.read_text())))

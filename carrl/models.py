@@ -20,7 +20,7 @@ from pathlib import Path
 
 from stable_baselines3 import DQN
 
-from carrl.io import sha256_file
+from carrl.io import ensure_writable, sha256_file
 
 __all__ = [
     "MODELS_DIR",
@@ -30,6 +30,7 @@ __all__ = [
     "load_model",
     "model_path",
     "shipped",
+    "shipping_folder",
     "verify_shipped",
 ]
 
@@ -106,6 +107,21 @@ def shipped(name: str) -> ShippedModel:
     if not isinstance(name, str) or name not in SHIPPED:
         raise ValueError(f"unknown shipped model {name!r}; known models: {sorted(SHIPPED)}")
     return SHIPPED[name]
+
+
+def shipping_folder() -> Path:
+    """``MODELS_DIR``, checked writable: where shipping a model or its card writes.
+
+    An install into a read-only site-packages cannot ship; the error says what can.
+    """
+    try:
+        return ensure_writable(MODELS_DIR)
+    except PermissionError as error:
+        raise PermissionError(
+            f"cannot write the shipped models' folder {MODELS_DIR} ({error.__cause__ or error}); "
+            "ship from a checkout installed with `pip install -e .`, or train and card into a "
+            "folder of your own (`carrl train NAME --out DIR`, `carrl card NAME --folder DIR`)"
+        ) from error
 
 
 def _remedy(name: str) -> str:

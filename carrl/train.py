@@ -37,10 +37,9 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
-from carrl import models
 from carrl.envs import BatchedCollisionAvoidance, CollisionAvoidanceVecEnv, test_cases
 from carrl.io import atomic_write, atomic_write_text, cache_dir, ensure_writable
-from carrl.models import SHIPPED, ModelFiles
+from carrl.models import SHIPPED, ModelFiles, shipping_folder
 
 __all__ = [
     "CARTPOLE_MAX_STEPS",
@@ -425,7 +424,7 @@ def _output_folder(
         return run_folder(config, seed) if out is None else ensure_writable(out)
     if config.name not in SHIPPED or SHIPPED[config.name].stem != config.stem:
         raise ValueError(f"config {config.name!r} is not a shipped model; only {sorted(SHIPPED)}")
-    return ensure_writable(models.MODELS_DIR)  # read at call time (tests point it elsewhere)
+    return shipping_folder()
 
 
 def train(

@@ -71,13 +71,21 @@ def test_train_defaults_to_a_run_folder_and_ship_says_so(
     assert (folder / "cartpole_dqn.zip").read_bytes() != before
 
 
-def test_train_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_train_and_card_bad_input(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     with pytest.raises(SystemExit):
         main(["train", "pong"])
     with pytest.raises(SystemExit):
         main(["train", "cartpole", "--out", str(tmp_path), "--ship"])
     assert main(["train", "cartpole", "--steps", "0", "--out", str(tmp_path)]) == 2
     assert "steps must be a positive int" in capsys.readouterr().err
+    monkeypatch.setattr(M, "MODELS_DIR", tmp_path / "cartpole_dqn.zip" / "models")
+    (tmp_path / "cartpole_dqn.zip").write_text("a file, not a folder")
+    assert main(["train", "cartpole", "--steps", "300", "--ship"]) == 2
+    assert "cannot write the shipped models' folder" in capsys.readouterr().err
+    assert main(["card", "cartpole"]) == 2
+    assert "cannot write the shipped models' folder" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------------------- card

@@ -86,6 +86,14 @@ def test_missing_shipped_model(shipped_copy: Path) -> None:
         M.load_model("cartpole")
 
 
+def test_an_unwritable_package_cannot_ship(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    blocker = tmp_path / "file"  # a file where the folder should be: unwritable, even for root
+    blocker.write_text("")
+    monkeypatch.setattr(M, "MODELS_DIR", blocker / "models")
+    with pytest.raises(PermissionError, match="carrl train NAME --out DIR"):
+        M.shipping_folder()
+
+
 def test_unknown_names_and_missing_paths(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="unknown shipped model 'pong'.*cartpole"):
         M.shipped("pong")
