@@ -52,8 +52,8 @@ from carrl.io import (
     sha256_file,
     source_digest,
 )
+from carrl.models import SHIPPED, load_model, model_path
 from carrl.networks import linear_relu_layers, q_network
-from carrl.train import CONFIGS, MODELS_DIR, load_model
 
 __all__ = [
     "COLUMNS",
@@ -124,7 +124,7 @@ def _perturbation_pairs(perturbations: Any) -> tuple[tuple[str, float], ...]:
 class SweepConfig:
     """Everything that defines a sweep's numbers (its cache key adds code and data digests).
 
-    - ``model``: a shipped model name (``carrl.train.CONFIGS``), a path to an SB3 ``.zip``, or a
+    - ``model``: a shipped model name (``carrl.models.SHIPPED``), a path to an SB3 ``.zip``, or a
       network object (SB3 ``DQN``, ``QNetwork``, ``nn.Sequential``).
     - ``domain``: ``"collision-avoidance"``, ``"cartpole"`` (or a registered one).
     - ``eps``: CARRL's radii, in the sensor's units (``eps = 0`` is the nominal DQN);
@@ -188,10 +188,10 @@ class SweepConfig:
         if self.pgd_step_size is not None:
             set_(self, "pgd_step_size", _number("pgd_step_size", self.pgd_step_size))
         if isinstance(self.model, str | os.PathLike) and not (
-                isinstance(self.model, str) and self.model in CONFIGS) \
+                isinstance(self.model, str) and self.model in SHIPPED) \
                 and not Path(self.model).is_file():
             raise FileNotFoundError(f"model {self.model!r} is neither a shipped model "
-                                    f"({sorted(CONFIGS)}) nor a file")
+                                    f"({sorted(SHIPPED)}) nor a file")
 
     @property
     def options(self) -> dict[str, Any]:
@@ -209,11 +209,7 @@ class SweepConfig:
 
 
 def _model_file(model: Any) -> Path | None:
-    if isinstance(model, str) and model in CONFIGS:
-        return MODELS_DIR / f"{CONFIGS[model].stem}.zip"
-    if isinstance(model, str | os.PathLike):
-        return Path(model)
-    return None
+    return model_path(model) if isinstance(model, str | os.PathLike) else None
 
 
 def _load_net(model: Any) -> torch.nn.Sequential:

@@ -1,0 +1,99 @@
+"""carrl.cards: the shipped cards describe the shipped files; a card is rewritten from a model."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import pytest
+
+from carrl import cards as C
+from carrl import models as M
+from carrl.evaluate import sweep
+from carrl.io import sha256_file
+from carrl.train import get_config, train
+
+NAMES = sorted(M.SHIPPED)
+BENCHMARK = {
+    "steps": 100,
+    "n_envs_batched": 8,
+    "single_steps_per_s": 500.0,
+    "batched_steps_per_s": 1000.0,
+    "speedup": 2.0,
+}
+
+
+def _card(name: str) -> dict:
+    return json.loads(M.shipped(name).files().card.read_text())
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_card_describes_the_shipped_file(name: str) -> None:
+    card = _card(name)
+    files = M.shipped(name).files()
+    assert card["sha256"] == sha256_file(files.model)
+    assert card["config"] == json.loads(json.dumps(asdict(get_config(name))))
+    assert card["training"]["seed"] == get_config(name).seed
+    markdown = files.card_markdown.read_text()
+    assert markdown == C.render_card(card)
+    assert "issue" not in markdown.lower()
+    assert files.log.is_file()
+    assert card["evaluation"]["seeds"] == [0, 1, 2, 3, 4]
+    assert card["evaluation"]["episodes_per_seed"] == 100
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_every_card_number_is_recomputed_exactly(name: str) -> None:
+    """Every point of the card (all perturbations, eps, opponents; means, intervals, standard
+    deviations, per-seed means) equals a fresh sweep of the shipped file: the sweep is
+    deterministic, so a number edited by hand, or computed by other code, fails here."""
+    card = _card(name)
+    evaluation = card["evaluation"]
+    config = C.card_config(name, M.shipped(name).files().model, evaluation["seeds"],
+                           evaluation["episodes_per_seed"])
+    df = sweep(config, cache=False, progress=False)
+    assert C.card_points(df) == evaluation["points"]
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_quality_bar_lines_come_from_the_card(name: str) -> None:
+    card = _card(name)
+    edited = json.loads(json.dumps(card))
+    point = C.find_point(edited, "none", 0.0, 0.0)
+    point["collided"]["mean"] = 0.0  # a number changed in the JSON changes the markdown
+    point["reward"]["mean"] += 1.0
+    assert C.render_card(edited) != C.render_card(card)
+
+
+def test_ship_then_card_makes_the_shipped_name_load_again(shipped_copy: Path) -> None:
+    """The release cycle on a copy of the package data: retrain over it, re-card, load."""
+    train("cartpole", seed=1, steps=300, ship=True)
+    with pytest.raises(ValueError, match="does not match its card"):
+        M.load_model("cartpole")
+    markdown = C.write_card("cartpole", seeds=(0,), episodes_per_seed=2, benchmark=BENCHMARK)
+    files = M.shipped("cartpole").files()
+    assert markdown == files.card_markdown
+    M.load_model("cartpole")
+    card = json.loads(files.card.read_text())
+    assert card["sha256"] == sha256_file(files.model)
+    assert card["training"]["seed"] == 1 and card["benchmark"] == BENCHMARK
+    assert markdown.read_text() == C.render_card(card)
+    assert "Speed-up of the batched env: 2.00 x" in markdown.read_text()
+    # The card's numbers are those of a sweep of the new file (seed 0, 2 episodes per point).
+    df = sweep(C.card_config("cartpole", files.model, (0,), 2), cache=False, progress=False)
+    assert C.card_points(df) == card["evaluation"]["points"]
+    # Re-rendering the markdown alone reproduces it from the JSON.
+    markdown.write_text("edited by hand")
+    assert C.render_markdown("cartpole").read_text() == C.render_card(card)
+
+
+def test_bad_benchmark_and_missing_card(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="benchmark lacks"):
+        C.write_card("cartpole", tmp_path, benchmark={"steps": 1})
+    with pytest.raises(TypeError, match="mapping"):
+        C.write_card("cartpole", tmp_path, benchmark=[1, 2])  # type: ignore[arg-type]
+    with pytest.raises(FileNotFoundError, match="carrl card cartpole"):
+        C.render_markdown("cartpole", tmp_path)
+    with pytest.raises(ValueError, match="unknown"):
+        C.write_card("pong", tmp_path)
