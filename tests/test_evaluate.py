@@ -16,13 +16,13 @@ from dask.distributed import Client, LocalCluster
 from stable_baselines3 import DQN
 from torch import nn
 
-import carrl
 import carrl.evaluate as ev
 from carrl.attacks import PerturbedObservation, make_perturbation
 from carrl.defense import CARRLPolicy
 from carrl.envs import MIXED_CYCLE, SENSED_POSITION, blocked_goal, paper_cases
 from carrl.envs.cartpole import initial_states
 from carrl.evaluate import SweepConfig, sweep
+from carrl.models import load_model
 
 torch.set_num_threads(1)
 CA = "carrl/CollisionAvoidance-v0"
@@ -92,7 +92,7 @@ def _replay(net, cfg: SweepConfig, row: pd.Series) -> tuple[float, int, bool, bo
 def test_sweep_rows_replay_with_the_single_env(kind: str, magnitude: float) -> None:
     """Every row (eps > 0 included) equals the gymnasium env + PerturbedObservation +
     CARRLPolicy with the same perturbation, on the paper's cases and the opponent cycle."""
-    net = carrl.train.load_model("collision-avoidance")
+    net = load_model("collision-avoidance")
     cfg = SweepConfig(net, eps=(0.0, 0.15), perturbations={kind: [magnitude]}, seeds=(2,),
                       episodes=8, pgd_steps=3)
     df = sweep(cfg, cache=False, progress=False)
