@@ -1,7 +1,7 @@
 """Steps per second: single gymnasium env vs the batched numpy env (N = 1, 64, 512).
 
 Why: evaluation sweeps run hundreds of thousands of episodes; the batched twin must make that
-cheap. Target (issue 3): batched at N = 512 >= 50x the single env's steps/s with "noncoop".
+cheap. Target: batched at N = 512 >= 50x the single env's steps/s with "noncoop".
 All numbers come from one run on one thread, measured side by side; a "step" is one episode
 advancing by dt (finished, frozen episodes are not counted). Two RL-agent policies:
 "random" (uniform actions: many episodes run to their time limit, so a batch spends its last

@@ -9,16 +9,18 @@ single-axis primitive, also used by the env's ``render()``.
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
+import seaborn as sns
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Polygon
+
+from carrl.io import atomic_write
 
 if TYPE_CHECKING:
     from carrl.envs.batched import Trajectory
@@ -120,7 +122,6 @@ def trajectories(
     ``(xmin, xmax, ymin, ymax)`` if given (a path that runs away is then cut at the frame),
     else the extent of all paths and goals.
     """
-    import seaborn as sns
 
     items = [trajs] if not isinstance(trajs, Sequence) else list(trajs)
     if not items:
@@ -186,19 +187,9 @@ def save_figure(fig: Figure, out_dir: str | os.PathLike[str], name: str, dpi: in
     """
     if not name or "/" in name or name.startswith("."):
         raise ValueError(f"figure name must be a plain file stem, got {name!r}")
-    folder = Path(out_dir) / "figures"
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"{name}.png"
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.", suffix=".png")
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=dpi, bbox_inches="tight", format="png")
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    path = Path(out_dir) / "figures" / f"{name}.png"
+    return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, bbox_inches="tight",
+                                                      format="png"))
 
 
 def training_curves(logs: Mapping[str, pd.DataFrame]) -> Figure:
@@ -208,7 +199,6 @@ def training_curves(logs: Mapping[str, pd.DataFrame]) -> Figure:
     collision rates, CartPole the rolling episode reward; both the exploration rate (dashed,
     right axis).
     """
-    import seaborn as sns
 
     if not logs:
         raise ValueError("no training logs given")
@@ -250,7 +240,6 @@ def q_bounds_per_action(table: pd.DataFrame, actions_deg: Sequence[float] | None
     ``actions_deg`` labels the x axis with each action's heading change in degrees. The nominal
     argmax and the argmax of every lower bound are marked.
     """
-    import seaborn as sns
 
     _require_columns(table, ("method", "action", "value"), "q-value table")
     methods = list(dict.fromkeys(table["method"]))
@@ -310,7 +299,6 @@ def robustness_vs_eps(
     ``eps``, ``<metric>_mean/_lo/_hi``); rows of panels are ``kinds``, columns ``metrics``.
     Error bars are the 95 % bootstrap intervals.
     """
-    import seaborn as sns
 
     needed = ["perturbation", "magnitude", "eps"]
     needed += [f"{m}_{s}" for m in metrics for s in ("mean", "lo", "hi")]
@@ -356,7 +344,6 @@ def metric_vs_eps(
     For CartPole (notebook 06), where the paper gives single numbers rather than curves:
     ``reference`` holds ``(eps, value, label)`` points drawn as black crosses (the paper's).
     """
-    import seaborn as sns
 
     needed = ["perturbation", "magnitude", "eps"] + [f"{metric}_{s}" for s in ("mean", "lo", "hi")]
     _require_columns(summary, needed, "summary")
@@ -391,7 +378,6 @@ def best_eps_vs_magnitude(best: pd.DataFrame, kinds: Sequence[str] = ("fgst", "u
     ``best_eps``, ``best_eps_lo``, ``best_eps_hi``). Each panel shows a least-squares line and
     Pearson's r (undefined, and not drawn, when either variable is constant).
     """
-    import seaborn as sns
 
     _require_columns(best, ("perturbation", "magnitude", "best_eps", "best_eps_lo",
                             "best_eps_hi"), "best-eps table")
@@ -428,7 +414,6 @@ def runtime_bars(timings: pd.DataFrame) -> Figure:
     ``batch`` (observations per call) and ``ms`` (median milliseconds per call); one panel per
     batch size, log scale.
     """
-    import seaborn as sns
 
     _require_columns(timings, ("what", "batch", "ms"), "timings")
     batches = sorted(timings["batch"].unique())
@@ -460,7 +445,6 @@ def bound_tightness(gaps: pd.DataFrame) -> Figure:
     by the exact drop ``Q(s) - exact minimum``: 0.1 = the bound drops 10 % further than the true
     worst case). Means with seeded 95 % bootstrap intervals (seaborn), log scales.
     """
-    import seaborn as sns
 
     _require_columns(gaps, ("eps", "method", "gap", "relative_gap"), "gap table")
     with sns.axes_style("whitegrid"):

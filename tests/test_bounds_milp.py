@@ -18,7 +18,8 @@ INF = math.inf
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_exact_minimum_is_attained_and_below_every_sample(p, seed):
     """The MILP value is reached by its own minimiser (so it is not too low) and no sampled or
-    attacked point goes below it (the presolve bug in REFERENCE.md returned a value too high)."""
+    attacked point goes below it (HiGHS with presolve on once returned a value too high on such
+    an encoding)."""
     net = random_net(seed, [3, 8, 8, 2])
     rng = np.random.default_rng(seed)
     obs = rng.normal(size=3)

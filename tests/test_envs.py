@@ -240,7 +240,7 @@ def _wrap(a):
 
 
 def reference_noncoop_episode(case, actions, ratio=8.0, f32=True):
-    """Scalar re-implementation of REFERENCE.md section 2 for the noncoop opponent."""
+    """Scalar re-implementation of the reference env's rules for the noncoop opponent."""
     rnd = (lambda x: float(np.float32(x))) if f32 else float
     pos = [list(map(float, case[i][0:2])) for i in range(2)]
     goal = [list(map(float, case[i][2:4])) for i in range(2)]

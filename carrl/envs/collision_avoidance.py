@@ -12,6 +12,10 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from carrl.plots import draw_trajectory
 
 from . import dynamics as dyn
 from .batched import BatchedCollisionAvoidance, Trajectory, observation_space, observed_position
@@ -177,11 +181,6 @@ class CollisionAvoidanceEnv(gym.Env):
         if self.render_mode is None:
             gym.logger.warn("render() called without render_mode; pass render_mode='rgb_array'")
             return None
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-
-        from carrl.plots import draw_trajectory
-
         if self._figure is None:
             self._figure = Figure(figsize=(5, 5), dpi=80)
             FigureCanvasAgg(self._figure)

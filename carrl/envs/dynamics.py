@@ -2,8 +2,8 @@
 
 One implementation for every environment: the single gymnasium env, the batched evaluation env
 and the SB3 ``VecEnv`` all call these functions on a batch of N episodes (the single env has
-N = 1), so they cannot drift apart. The rules follow REFERENCE.md section 2 ("Exact rules of the
-reference environment"): commands are computed from the pre-move state, rounded to float32, then
+N = 1), so they cannot drift apart. The rules are the reference environment's (the book's
+environment page): commands are computed from the pre-move state, rounded to float32, then
 every agent turns and moves; goal, collision and reward are evaluated on the post-move positions.
 
 Agent 0 of every episode is the RL agent, agent 1 the other agent. Arrays carry a leading

@@ -1,4 +1,4 @@
-"""Random two-agent test cases in the reference env's style (REFERENCE.md section 2).
+"""Random two-agent test cases in the reference env's style (our generator, for training).
 
 A case is a ``(2, 6)`` array, rows ``[sx, sy, gx, gy, pref_speed, radius]``, row 0 = RL agent,
 row 1 = other agent. Radii are uniform in [0.2, 0.8] m; preferred speeds in [0.5, 1.5] m/s (the
