@@ -26,13 +26,13 @@
 # exact minimum by mixed-integer programming (MILP).
 
 # %% tags=["parameters"]
-mode = "quick"
-out_dir = "book/_generated"
-model_name = "collision-avoidance"
-eps = 0.2  # m, robustness radius on the other agent's observed position (p_par, p_orth)
-sigma = 0.3  # m, uniform noise on the same two observations
-opponent = "noncoop"
-seed = 0
+mode: str = "full"  # "smoke" (seconds), "quick" (minutes) or "full" (the paper's protocol)
+out_dir: str = "book/_generated"  # folder for figures and recordings (from the repo root)
+model_name: str = "collision-avoidance"  # a shipped model name or an SB3 .zip path
+eps: float = 0.2  # m, robustness radius on the other agent's observed position (p_par, p_orth)
+sigma: float = 0.3  # m, uniform noise on the same two observations
+opponent: str = "noncoop"  # "static", "noncoop", "orca", "ga3c" or "mixed" (cycled by case index)
+seed: int = 0  # seed of the test cases and the noise
 
 # %%
 # %matplotlib inline

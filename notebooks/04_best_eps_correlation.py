@@ -24,10 +24,10 @@
 # grid point) and a least-squares line with Pearson's r. Ties go to the smallest ε.
 
 # %% tags=["parameters"]
-mode = "quick"
-out_dir = "book/_generated"
-model_name = "collision-avoidance"
-opponent = "mixed"
+mode: str = "full"  # "smoke" (seconds), "quick" (minutes) or "full" (the paper's protocol)
+out_dir: str = "book/_generated"  # folder for figures and recordings (from the repo root)
+model_name: str = "collision-avoidance"  # a shipped model name or an SB3 .zip path
+opponent: str = "mixed"  # "static", "noncoop", "orca", "ga3c" or "mixed" (cycled by case index)
 
 # %%
 # %matplotlib inline

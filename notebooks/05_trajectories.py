@@ -25,13 +25,13 @@
 # and the chosen action.
 
 # %% tags=["parameters"]
-mode = "quick"
-out_dir = "book/_generated"
-model_name = "collision-avoidance"
-sigma = 0.4  # m, uniform noise on the other agent's observed position (Fig. 5)
-eps_fig5 = 0.1  # m
-eps_fig6 = [0.0, 0.1, 0.2, 0.3, 0.4, 1.0]  # m
-seed = 0
+mode: str = "full"  # "smoke" (seconds), "quick" (minutes) or "full" (the paper's protocol)
+out_dir: str = "book/_generated"  # folder for figures and recordings (from the repo root)
+model_name: str = "collision-avoidance"  # a shipped model name or an SB3 .zip path
+sigma: float = 0.4  # m, uniform noise on the other agent's observed position (Fig. 5)
+eps_fig5: float = 0.1  # m, CARRL's robustness radius in Fig. 5
+eps_fig6: list[float] = [0.0, 0.1, 0.2, 0.3, 0.4, 1.0]  # m, one trajectory per radius (Fig. 6)
+seed: int = 0  # seed of the test cases and the noise
 
 # %%
 # %matplotlib inline

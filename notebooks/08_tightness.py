@@ -25,10 +25,10 @@
 # the bound drops below the nominal value Q(s) (0 = exact; 0.1 = "within 10 %").
 
 # %% tags=["parameters"]
-mode = "quick"
-out_dir = "book/_generated"
-model_name = "collision-avoidance"
-seed = 0
+mode: str = "full"  # "smoke" (seconds), "quick" (minutes) or "full" (the paper's protocol)
+out_dir: str = "book/_generated"  # folder for figures and recordings (from the repo root)
+model_name: str = "collision-avoidance"  # a shipped model name or an SB3 .zip path
+seed: int = 0  # seed of the test cases and of the states drawn from them
 
 # %%
 # %matplotlib inline
