@@ -21,7 +21,19 @@ export PYDEVD_DISABLE_FILE_VALIDATION := 1
 
 env: $(STAMP)
 
+# environment.lock pins packages for CPython 3.11 (any 3.11.x; pyproject.toml: requires-python
+# >=3.11). Checked before the venv is made: an older Python stops here with what to do, a newer one
+# gets a warning (some pins may have no wheel for it).
+CHECK_PYTHON := import sys; v = "%d.%d.%d" % sys.version_info[:3]; \
+  sys.exit("make: carrl needs Python 3.11 or newer (environment.lock pins packages for CPython \
+  3.11), but " + sys.executable + " is Python " + v + ". Install Python 3.11 and run make \
+  PYTHON=python3.11 (or delete a .venv made with an older Python).") \
+  if sys.version_info < (3, 11) else None; \
+  sys.version_info[:2] > (3, 11) and sys.stderr.write("make: warning: environment.lock was made \
+  for Python 3.11; " + sys.executable + " is Python " + v + "\n")
+
 $(STAMP): environment.lock pyproject.toml
+	@if test -x $(PY); then $(PY) -c '$(CHECK_PYTHON)'; else $(PYTHON) -c '$(CHECK_PYTHON)'; fi
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -r environment.lock
@@ -35,14 +47,17 @@ lint: $(STAMP)
 test: $(STAMP) lint
 	$(PY) -m pytest -q
 
-# Execute every notebook (jupytext -> papermill, quick mode) into book/_generated, then build
-# the book into book/_build/html. A failing notebook fails the build.
+# Execute every notebook (jupytext -> papermill) into book/_generated, then build the book into
+# book/_build/html. A failing notebook fails the build. MODE=full (default) is the paper's
+# protocol, 5 seeds x 100 episodes per point; MODE=quick for development. ARGS go to
+# tools/build_book.py, e.g. make book ARGS="--only 05_trajectories -p sigma 0.3 --out /tmp/mine"
+MODE ?= full
+ARGS ?=
 book: $(STAMP)
-	$(PY) tools/build_book.py --mode quick
+	$(PY) tools/build_book.py --mode $(MODE) $(ARGS)
 
-# The same with the paper's protocol (5 seeds x 100 episodes per point): make figures FULL=1
-figures: $(STAMP)
-	$(PY) tools/build_book.py --mode $(if $(FULL),full,quick)
+# Kept for older instructions (`make figures FULL=1`): the same as make book.
+figures: book
 
 # Retrain the shipped models (models/*.zip + CSV logs + JSON run records) with their configs'
 # seeds. `make train STEPS=2000` is a quick smoke run; it writes to .cache/train-smoke instead of
