@@ -15,8 +15,9 @@ timeline counts decisions; rerun's 2-D view draws the y axis pointing down):
 - ``world/eps_box``: the eps-box around the observed position (a rotated rectangle, since eps is
   given in the agent's ego frame).
 - ``world/agent_path``, ``world/other_path``: the true paths so far.
-- ``q/<kk>`` and ``q_lower/<kk>``: per-action nominal Q-value and certified lower bound
-  (``kk`` = action index, two digits; 05 = straight ahead).
+- ``q/<a>`` and ``q_lower/<a>``: per-action nominal Q-value and certified lower bound, each
+  series named by the heading change the action stands for, in whole degrees (``ACTION_SERIES``:
+  ``-30deg`` ... ``0deg`` (straight ahead) ... ``30deg``; positive turns counter-clockwise).
 - ``decision/action``: the chosen action index; ``decision/outcome`` (text log, last step).
 """
 
@@ -31,10 +32,14 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from carrl.envs.dynamics import OTHER_POSITION, ego_frame
+from carrl.envs.dynamics import ACTIONS, OTHER_POSITION, ego_frame
 from carrl.plots import AGENT_COLORS
 
-__all__ = ["record_episode", "record_rollout"]
+__all__ = ["ACTION_SERIES", "record_episode", "record_rollout"]
+
+# One series name per action: its heading change in degrees ("+" would need escaping in an
+# entity path, so positive changes carry no sign).
+ACTION_SERIES: tuple[str, ...] = tuple(f"{round(float(np.degrees(a)))}deg" for a in ACTIONS)
 
 # The figures' colours (RL agent blue, other agent red), as 0-255 RGB for rerun.
 _AGENT_COLOR, _OTHER_COLOR = (
@@ -91,13 +96,14 @@ def record_episode(
 ) -> Path:
     """Write one episode to a rerun ``.rrd`` file at ``path`` (atomically) and return the path.
 
-    Shapes (T decisions, A actions): ``positions (T+1, 2, 2)`` true positions of [agent, other]
-    at reset and after every step; ``goals (2, 2)``; ``radii (2,)``; ``observed_other (T, 2)``
-    where the agent saw the other agent (world frame) before each decision; ``actions (T,)``
-    ints; ``q_values (T, A)`` nominal Q-values of the observation; ``q_lower (T, A)`` the
-    certified lower bounds (None for a nominal policy); ``eps`` the robustness radius CARRL used:
-    a scalar, the two position half-widths ``(p_par, p_orth)``, or the whole per-dimension
-    vector (its ``OTHER_POSITION`` entries are used). The box is drawn in the agent's ego frame.
+    Shapes (T decisions, A = 11 actions, named by ``ACTION_SERIES``): ``positions (T+1, 2, 2)``
+    true positions of [agent, other] at reset and after every step; ``goals (2, 2)``;
+    ``radii (2,)``; ``observed_other (T, 2)`` where the agent saw the other agent (world frame)
+    before each decision; ``actions (T,)`` ints; ``q_values (T, A)`` nominal Q-values of the
+    observation; ``q_lower (T, A)`` the certified lower bounds (None for a nominal policy);
+    ``eps`` the robustness radius CARRL used: a scalar, the two position half-widths
+    ``(p_par, p_orth)``, or the whole per-dimension vector (its ``OTHER_POSITION`` entries are
+    used). The box is drawn in the agent's ego frame.
     """
     positions = _as_array("positions", positions, (None, 2, 2))
     steps = positions.shape[0] - 1
@@ -111,7 +117,7 @@ def record_episode(
     actions_f = _as_array("actions", actions, (steps,))
     if np.any(actions_f != np.round(actions_f)) or np.any(actions_f < 0):
         raise ValueError("actions must be non-negative integers")
-    q_values = _as_array("q_values", q_values, (steps, None))
+    q_values = _as_array("q_values", q_values, (steps, len(ACTION_SERIES)))
     n_actions = q_values.shape[1]
     if np.any(actions_f >= n_actions):
         raise ValueError(f"actions must be < {n_actions} (the number of Q-value columns)")
@@ -176,11 +182,11 @@ def record_episode(
             decisions,
             rr.LineStrips2D.columns(strips=list(boxes), colors=np.tile(_BOX_COLOR, (steps, 1))),
         )
-    for k in range(n_actions):
-        rec.send_columns(f"q/{k:02d}", decisions, rr.Scalars.columns(scalars=q_values[:, k]))
+    for k, series in enumerate(ACTION_SERIES):
+        rec.send_columns(f"q/{series}", decisions, rr.Scalars.columns(scalars=q_values[:, k]))
         if q_lower is not None:
             rec.send_columns(
-                f"q_lower/{k:02d}", decisions, rr.Scalars.columns(scalars=q_lower[:, k])
+                f"q_lower/{series}", decisions, rr.Scalars.columns(scalars=q_lower[:, k])
             )
     rec.send_columns("decision/action", decisions, rr.Scalars.columns(scalars=actions_f))
     rec.set_time("step", sequence=steps)

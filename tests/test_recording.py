@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 import rerun.chunk as rrc
 
-from carrl.recording import record_episode, record_rollout
+from carrl.envs.dynamics import ACTIONS
+from carrl.recording import ACTION_SERIES, record_episode, record_rollout
 
 T = 12
 N_ACTIONS = 11
@@ -63,7 +64,7 @@ def test_recording_holds_the_episode(tmp_path: Path) -> None:
         "/world/goals", "/world/agent", "/world/other", "/world/other_observed",
         "/world/eps_box", "/world/agent_path", "/world/other_path",
         "/decision/action", "/decision/outcome",
-    } | {f"/q/{k:02d}" for k in range(N_ACTIONS)} | {f"/q_lower/{k:02d}" for k in range(N_ACTIONS)}
+    } | {f"/q/{name}" for name in ACTION_SERIES} | {f"/q_lower/{name}" for name in ACTION_SERIES}
     assert expected <= set(data)
 
     agent = data["/world/agent"]
@@ -93,10 +94,10 @@ def test_recording_holds_the_episode(tmp_path: Path) -> None:
         np.testing.assert_allclose(side_a, 0.2, atol=1e-5)
 
     for k in (0, 5, 10):
-        q = data[f"/q/{k:02d}"]
+        q = data[f"/q/{ACTION_SERIES[k]}"]
         assert q["step"] == list(range(T))
         np.testing.assert_allclose(np.concatenate(q["Scalars:scalars"]), episode["q_values"][:, k])
-        q_lower = np.concatenate(data[f"/q_lower/{k:02d}"]["Scalars:scalars"])
+        q_lower = np.concatenate(data[f"/q_lower/{ACTION_SERIES[k]}"]["Scalars:scalars"])
         np.testing.assert_allclose(q_lower, episode["q_lower"][:, k])
     actions = np.concatenate(data["/decision/action"]["Scalars:scalars"])
     np.testing.assert_array_equal(actions, episode["actions"])
@@ -107,7 +108,7 @@ def test_nominal_episode_has_no_bounds_and_no_box(tmp_path: Path) -> None:
     episode = _episode(1)
     episode.update(q_lower=None, eps=0.0)
     data = _columns(record_episode(tmp_path / "nominal.rrd", **episode))
-    assert "/q/00" in data
+    assert "/q/-30deg" in data
     assert not any(name.startswith("/q_lower") for name in data)
     assert "/world/eps_box" not in data
 
@@ -123,8 +124,14 @@ def test_rerun_cli_reads_the_recording(tmp_path: Path) -> None:
     stats = subprocess.run([str(cli), "rrd", "stats", str(path)], env=env,
                            capture_output=True, text=True, timeout=60, check=True)
     assert "/world/other_observed" in stats.stdout
-    assert "/q_lower/05" in stats.stdout
+    assert "/q_lower/0deg" in stats.stdout
     assert "step" in stats.stdout
+
+
+def test_series_are_named_by_heading_change() -> None:
+    degrees = [float(name.removesuffix("deg")) for name in ACTION_SERIES]
+    np.testing.assert_allclose(degrees, np.degrees(ACTIONS), atol=1e-9)
+    assert len(set(ACTION_SERIES)) == len(ACTIONS)
 
 
 @pytest.mark.parametrize(
@@ -137,6 +144,7 @@ def test_rerun_cli_reads_the_recording(tmp_path: Path) -> None:
         ({"actions": np.full(T, 11)}, "actions must be <"),
         ({"actions": np.full(T, 1.5)}, "non-negative integers"),
         ({"q_lower": np.zeros((T, 3))}, "q_lower must have shape"),
+        ({"q_values": np.zeros((T, 3))}, "q_values must have shape"),
         ({"eps": -0.1}, "eps must be >= 0"),
         ({"eps": np.zeros(3)}, "eps must be a scalar"),
         ({"q_values": np.full((T, N_ACTIONS), np.inf)}, "q_values contains NaN or inf"),
@@ -181,7 +189,7 @@ def test_records_a_real_rollout(tmp_path: Path) -> None:
         traj.observed_other[:steps, 1], atol=1e-5,
     )
     np.testing.assert_allclose(
-        np.concatenate(data["/q_lower/05"]["Scalars:scalars"]), traj.q_lower[:steps, 1, 5],
+        np.concatenate(data["/q_lower/0deg"]["Scalars:scalars"]), traj.q_lower[:steps, 1, 5],
         rtol=1e-6,
     )
     assert len(data["/world/eps_box"]["LineStrips2D:strips"]) == steps
