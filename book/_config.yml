@@ -4,7 +4,19 @@ copyright: "2026"
 only_build_toc_files: true
 execute:
   execute_notebooks: "off"
+parse:
+  myst_enable_extensions:  # Jupyter Book's defaults, plus amsmath for the method's equations
+    - amsmath
+    - colon_fence
+    - dollarmath
+    - linkify
+    - substitution
+bibtex_bibfiles:
+  - references.bib
 sphinx:
+  local_extensions:
+    offline_mathjax: _ext  # MathJax served with the book when sphinx-mathjax-offline is installed
   config:
     html_show_copyright: false
     numfig: false  # our figure captions cite the paper's figure numbers; ours would clash
+    bibtex_reference_style: author_year
