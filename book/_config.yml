@@ -11,12 +11,15 @@ parse:
     - dollarmath
     - linkify
     - substitution
+    - tasklist
 bibtex_bibfiles:
   - references.bib
+bibtex_reference_style: label  # numbered, like the bibliography's entries
 sphinx:
   local_extensions:
     offline_mathjax: _ext  # MathJax served with the book when sphinx-mathjax-offline is installed
+    no_figure_numbers: _ext  # numfig below, kept against sphinx_jupyterbook_latex
   config:
     html_show_copyright: false
     numfig: false  # our figure captions cite the paper's figure numbers; ours would clash
-    bibtex_reference_style: author_year
+    bibtex_default_style: plain

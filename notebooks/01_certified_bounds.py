@@ -26,12 +26,12 @@
 # exact minimum by mixed-integer programming (MILP).
 
 # %% tags=["parameters"]
-mode: str = "full"  # "smoke" (seconds), "quick" (minutes) or "full" (the paper's protocol)
-out_dir: str = "book/_generated"  # folder for figures and recordings (from the repo root)
+mode: str = "full"  # "smoke", "quick" or "full" (the paper's protocol)
+out_dir: str = "book/_generated"  # figures and recordings go here (from the repo root)
 model_name: str = "collision-avoidance"  # a shipped model name or an SB3 .zip path
-eps: float = 0.2  # m, robustness radius on the other agent's observed position (p_par, p_orth)
+eps: float = 0.2  # m, robustness radius on the other agent's observed position
 sigma: float = 0.3  # m, uniform noise on the same two observations
-opponent: str = "noncoop"  # "static", "noncoop", "orca", "ga3c" or "mixed" (cycled by case index)
+opponent: str = "noncoop"  # "static", "noncoop", "orca", "ga3c" or "mixed" (cycled)
 seed: int = 0  # seed of the test cases and the noise
 
 # %%

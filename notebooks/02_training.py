@@ -24,8 +24,8 @@
 # layers of 4 units and reached a reward of 199 (of at most 200) without noise.
 
 # %% tags=["parameters"]
-mode: str = "full"  # "smoke" (seconds), "quick" (minutes) or "full" (the paper's protocol)
-out_dir: str = "book/_generated"  # folder for figures and recordings (from the repo root)
+mode: str = "full"  # "smoke", "quick" or "full" (the paper's protocol)
+out_dir: str = "book/_generated"  # figures and recordings go here (from the repo root)
 models_dir: str = "models"  # folder with the models' CSV logs and JSON run records
 
 # %%

@@ -37,10 +37,10 @@
 # hurts the nominal DQN and CARRL has nothing to correct.
 
 # %% tags=["parameters"]
-mode: str = "full"  # "smoke" (seconds), "quick" (minutes) or "full" (the paper's protocol)
-out_dir: str = "book/_generated"  # folder for figures and recordings (from the repo root)
+mode: str = "full"  # "smoke", "quick" or "full" (the paper's protocol)
+out_dir: str = "book/_generated"  # figures and recordings go here (from the repo root)
 model_name: str = "collision-avoidance"  # a shipped model name or an SB3 .zip path
-opponent: str = "mixed"  # "static", "noncoop", "orca", "ga3c" or "mixed" (cycled by case index)
+opponent: str = "mixed"  # "static", "noncoop", "orca", "ga3c" or "mixed" (cycled)
 
 # %%
 # %matplotlib inline

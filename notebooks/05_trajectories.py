@@ -25,12 +25,12 @@
 # and the chosen action.
 
 # %% tags=["parameters"]
-mode: str = "full"  # "smoke" (seconds), "quick" (minutes) or "full" (the paper's protocol)
-out_dir: str = "book/_generated"  # folder for figures and recordings (from the repo root)
+mode: str = "full"  # "smoke", "quick" or "full" (the paper's protocol)
+out_dir: str = "book/_generated"  # figures and recordings go here (from the repo root)
 model_name: str = "collision-avoidance"  # a shipped model name or an SB3 .zip path
 sigma: float = 0.4  # m, uniform noise on the other agent's observed position (Fig. 5)
 eps_fig5: float = 0.1  # m, CARRL's robustness radius in Fig. 5
-eps_fig6: list[float] = [0.0, 0.1, 0.2, 0.3, 0.4, 1.0]  # m, one trajectory per radius (Fig. 6)
+eps_fig6: list[float] = [0.0, 0.1, 0.2, 0.3, 0.4, 1.0]  # m, one run per radius (Fig. 6)
 seed: int = 0  # seed of the test cases and the noise
 
 # %%

@@ -22,8 +22,8 @@
 # same seeds and noise draws for every ε (common random numbers).
 
 # %% tags=["parameters"]
-mode: str = "full"  # "smoke" (seconds), "quick" (minutes) or "full" (the paper's protocol)
-out_dir: str = "book/_generated"  # folder for figures and recordings (from the repo root)
+mode: str = "full"  # "smoke", "quick" or "full" (the paper's protocol)
+out_dir: str = "book/_generated"  # figures and recordings go here (from the repo root)
 model_name: str = "cartpole"  # a shipped model ("cartpole") or an SB3 .zip path
 sigma: float = 0.25  # uniform noise on all four observations (the paper: 0.25)
 

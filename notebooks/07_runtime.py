@@ -26,8 +26,8 @@
 # agent deciding) and batch 1024 (a batched evaluation sweep).
 
 # %% tags=["parameters"]
-mode: str = "full"  # "smoke" (seconds), "quick" (minutes) or "full" (the paper's protocol)
-out_dir: str = "book/_generated"  # folder for figures and recordings (from the repo root)
+mode: str = "full"  # "smoke", "quick" or "full" (the paper's protocol)
+out_dir: str = "book/_generated"  # figures and recordings go here (from the repo root)
 model_name: str = "collision-avoidance"  # a shipped model name or an SB3 .zip path
 eps: float = 0.1  # m, robustness radius on the other agent's observed position
 

@@ -25,8 +25,8 @@
 # the bound drops below the nominal value Q(s) (0 = exact; 0.1 = "within 10 %").
 
 # %% tags=["parameters"]
-mode: str = "full"  # "smoke" (seconds), "quick" (minutes) or "full" (the paper's protocol)
-out_dir: str = "book/_generated"  # folder for figures and recordings (from the repo root)
+mode: str = "full"  # "smoke", "quick" or "full" (the paper's protocol)
+out_dir: str = "book/_generated"  # figures and recordings go here (from the repo root)
 model_name: str = "collision-avoidance"  # a shipped model name or an SB3 .zip path
 seed: int = 0  # seed of the test cases and of the states drawn from them
 

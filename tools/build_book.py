@@ -420,8 +420,8 @@ def main(argv: list[str] | None = None) -> int:
         stale.unlink()
     for source in sources:
         start = time.perf_counter()
-        shown = " ".join(f"{k}={v!r}" for k, v in parameters.items())
-        print(f"[build_book] executing {source.name} (mode={args.mode} {shown}) ...", flush=True)
+        shown = "".join(f" {k}={v!r}" for k, v in parameters.items())
+        print(f"[build_book] executing {source.name} (mode={args.mode}{shown}) ...", flush=True)
         try:
             execute(source, out_dir, args.mode, parameters=parameters)
         except NotebookFailed as error:
