@@ -174,10 +174,9 @@ def check_parameters(sources: list[Path], parameters: dict[str, object]) -> None
         unknown = sorted(set(parameters) - set(declared))
         if unknown:
             names = ", ".join(sorted(set(declared) - set(RESERVED)))
-            raise ValueError(
-                f"{source.stem} has no parameter {', '.join(unknown)}; its parameters: {names}"
-                " (use --only to pass a parameter to some notebooks)"
-            )
+            hint = " (use --only to pass a parameter to some notebooks)" if len(sources) > 1 else ""
+            raise ValueError(f"{source.stem} has no parameter {', '.join(unknown)};"
+                             f" its parameters: {names}{hint}")
         for name, value in parameters.items():
             type_name = declared[name]["inferred_type_name"]
             if not _conforms(value, type_name):
