@@ -24,9 +24,9 @@
 # layers of 4 units and reached a reward of 199 (of at most 200) without noise.
 
 # %% tags=["parameters"]
-mode = "quick"
-out_dir = "book/_generated"
-models_dir = ""  # "": the shipped models; or a folder written by `carrl train` (a run folder)
+mode: str = "full"  # "smoke", "quick" or "full" (the paper's protocol)
+out_dir: str = "book/_generated"  # figures and recordings go here (from the repo root)
+models_dir: str = ""  # "": the shipped models; or a run folder written by `carrl train`
 
 # %%
 # %matplotlib inline

@@ -171,7 +171,7 @@ def test_record_carrl_under_noise(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert main(argv) == 0
     assert path.is_file() and str(path) in capsys.readouterr().out
     entities = {chunk.entity_path for chunk in rrc.RrdReader(path).stream().to_chunks()}
-    assert "/world/eps_box" in entities and "/q_lower/00" in entities
+    assert "/world/eps_box" in entities and "/q_lower/-30deg" in entities
     policy = CARRLPolicy(M.load_model("collision-avoidance"), 0.1, sensor=SENSED_POSITION)
     runs = rollout(policy, paper_cases(3, 2)[1:], "noncoop", UniformNoise(0.2, SENSED_POSITION),
                    keys=[[3, 1]])
