@@ -16,8 +16,8 @@ from carrl.attacks import UniformNoise
 from carrl.defense import CARRLPolicy
 from carrl.envs import SENSED_POSITION, paper_cases
 from carrl.envs.dynamics import ACTIONS
-from carrl.rollouts import rollout
 from carrl.recording import ACTION_SERIES, record_episode, record_rollout
+from carrl.rollouts import rollout
 
 T = 12
 N_ACTIONS = 11
