@@ -1,12 +1,14 @@
 """Episodes per second of a batched CARRL sweep vs a plain single-env loop, side by side.
 
 Collision avoidance, opponents noncoop and orca, CARRL with CROWN, 11 robustness values
-eps in [0, 0.5]. The batched side runs ``carrl.evaluate.sweep`` on one FGST and one uniform-noise
-magnitude (a measured fraction of the paper's Fig. 3 grid: 11 eps x 5 magnitudes x 2 kinds x
-500 episodes = 55,000 episodes) and extrapolates the full grid's time from it. The plain side is
-the paper's setting: one gymnasium env, the attack wrapper, and ``CARRLPolicy.predict`` called on
-one observation at a time. Both sides play the same cases (seed 0), so their outcomes are
-compared too. One torch thread (the machine is shared); the ratio is what carries over.
+eps in [0, 0.5], our generator's cases (the same measurement as earlier versions of this script,
+so their numbers compare). The batched side runs ``carrl.evaluate.sweep`` on one FGST and one
+uniform-noise magnitude (a measured fraction of the paper's Fig. 3 grid: 11 eps x 5 magnitudes x
+2 kinds x 500 episodes = 55,000 episodes) and extrapolates the full grid's time from it. The plain
+side is the paper's setting: one gymnasium env, the attack wrapper, and ``CARRLPolicy.predict``
+called on one observation at a time. Both sides play the same cases (seed 0), so their outcomes
+are compared too. One torch thread (the machine is shared); the ratio is what carries over.
+``--full OPPONENT`` times the paper's whole Fig. 3 grid instead (the paper's cases, Fast-Lin).
 
     .venv/bin/python benchmarks/bench_sweep.py [--model PATH.zip (default: the shipped model)]
         [--episodes-per-seed 20] [--loop-episodes 2] [--opponents noncoop orca]
@@ -24,11 +26,15 @@ import torch
 from torch import nn
 
 import carrl  # noqa: F401  (registers the env id)
-from carrl.attacks import FGST, PerturbedObservation
-from carrl.defense import CARRLPolicy, eps_vector
+from carrl.attacks import FGST, PGD, PerturbedObservation
+from carrl.defense import CARRLPolicy
 from carrl.envs import SENSED_POSITION, test_cases
-from carrl.evaluate import CA_ENV, sweep
+from carrl.evaluate import SweepConfig, sweep
 from carrl.models import load_model, model_path
+from carrl.networks import q_network
+from carrl.rollouts import rollout
+
+CA_ENV = "carrl/CollisionAvoidance-v0"
 
 GRID_EPISODES = 11 * 5 * 2 * 500
 EPS = [round(float(e), 3) for e in np.linspace(0.0, 0.5, 11)]
@@ -49,24 +55,25 @@ def load(model: str | None) -> tuple[object, str]:
 
 
 def batched(model: object, opponent: str, kind: str, mag: float, episodes: int):
+    config = SweepConfig(model, eps=EPS, perturbations={kind: [mag]}, episodes=episodes,
+                         method="crown", env={"cases": "generated", "opponent": opponent})
     t0 = time.perf_counter()
-    df = sweep(model, CA_ENV, EPS, {kind: [mag]}, seeds=(0, 1, 2, 3, 4),
-               episodes_per_seed=episodes, opponent=opponent, cache=False, progress=False)
+    df = sweep(config, cache=False, progress=False)
     return time.perf_counter() - t0, df
 
 
 def plain_loop(model: object, opponent: str, episodes: int):
     """The paper's way: single env, wrapper, one predict per observation."""
-    net = carrl.networks.q_network(model)
+    net = q_network(model)
     cases = test_cases(episodes, 0, opponent)
     decisions, rewards = 0, {}
     t0 = time.perf_counter()
     for eps in EPS:
-        policy = CARRLPolicy(net, eps_vector(eps, 11, SENSED_POSITION), method="crown")
+        policy = CARRLPolicy(net, eps, sensor=SENSED_POSITION, method="crown")
         env = PerturbedObservation(gymnasium.make(CA_ENV, opponent=opponent),
                                    FGST(net, FGST_MAG, SENSED_POSITION))
         for j in range(episodes):
-            obs, _ = env.reset(options={"agents": cases[j]})
+            obs, _ = env.reset(options={"agents": cases[j], "episode_key": (0, j)})
             total, done = 0.0, False
             while not done:
                 action, _ = policy.predict(obs)
@@ -80,10 +87,7 @@ def plain_loop(model: object, opponent: str, episodes: int):
 
 def attack_strength(model: object) -> None:
     """FGST beside PGD on states the nominal policy visits: how often each flips the action."""
-    from carrl.attacks import PGD
-    from carrl.evaluate import rollout
-
-    net = carrl.networks.q_network(model)
+    net = q_network(model)
     tr = rollout(CARRLPolicy(net), test_cases(40, 7), "noncoop")
     states = tr.true_obs[tr.active]
     with torch.no_grad():
@@ -108,8 +112,9 @@ def attack_strength(model: object) -> None:
 def full_grid(model: object, name: str, opponent: str) -> None:
     """The paper-scale Fig. 3 grid in one sweep, timed end to end (no cache)."""
     grid = {"fgst": [0.1, 0.15, 0.2, 0.25, 0.3], "uniform": [0.1, 0.2, 0.3, 0.4, 0.5]}
+    config = SweepConfig(model, eps=EPS, perturbations=grid, env={"opponent": opponent})
     t0 = time.perf_counter()
-    df = sweep(model, CA_ENV, EPS, grid, opponent=opponent, cache=False, progress=False)
+    df = sweep(config, cache=False, progress=False)
     seconds = time.perf_counter() - t0
     print(f"model: {name}; opponent {opponent}; torch threads = 1")
     print(f"full Fig. 3 grid: {len(df)} episodes, {int(df.steps.sum())} decisions in "

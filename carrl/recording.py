@@ -24,7 +24,6 @@ timeline counts decisions; rerun's 2-D view draws the y axis pointing down):
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +32,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from carrl.envs.dynamics import ACTIONS, OTHER_POSITION, ego_frame
+from carrl.io import atomic_write
 from carrl.plots import AGENT_COLORS
 
 __all__ = ["ACTION_SERIES", "record_episode", "record_rollout"]
@@ -192,17 +192,13 @@ def record_episode(
     rec.set_time("step", sequence=steps)
     if outcome is not None:
         rec.log("decision/outcome", rr.TextLog(outcome))
-    with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".rrd.tmp", delete=False) as handle:
-        temporary = Path(handle.name)
-    try:
+
+    def write(temporary: Path) -> None:
         rec.save(temporary, default_blueprint=_blueprint())
         rec.flush()
         rec.disconnect()
-        temporary.chmod(0o644)  # NamedTemporaryFile creates 0600; a recording is for sharing
-        os.replace(temporary, path)
-    finally:
-        temporary.unlink(missing_ok=True)
-    return path
+
+    return atomic_write(path, write)
 
 
 def record_rollout(

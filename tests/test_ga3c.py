@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from carrl.envs import ga3c_cadrl as G
+from carrl.io import sha256_file
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURE = ROOT / "tests" / "data" / "ga3c_cadrl_reference.npz"  # copy of shared/fixtures/
@@ -267,6 +268,26 @@ def _wheel_path() -> Path | None:
         if p and p.is_file():
             return p
     return None
+
+
+def test_shipped_weights_match_their_recorded_digest(tmp_path, monkeypatch):
+    """Offline provenance: the shipped file is the one the extraction wrote (digest in the data
+    README and the module); a modified copy in its place is refused."""
+    assert sha256_file(G.WEIGHTS_PATH) == G.WEIGHTS_SHA256
+    assert G.WEIGHTS_SHA256 in (G.WEIGHTS_PATH.parent / "README.md").read_text()
+    fake = tmp_path / "ga3c_cadrl.npz"
+    with np.load(G.WEIGHTS_PATH) as shipped:
+        arrays = {k: shipped[k] for k in shipped.files}
+    arrays["logits_p_bias"] = arrays["logits_p_bias"] + np.float32(1e-3)
+    np.savez(fake, **arrays)
+    monkeypatch.setattr(G, "WEIGHTS_PATH", fake)
+    G._load_weights_cached.cache_clear()
+    try:
+        with pytest.raises(ValueError, match="was modified"):
+            G.load_weights()
+    finally:
+        monkeypatch.undo()
+        G._load_weights_cached.cache_clear()
 
 
 @pytest.mark.skipif(_wheel_path() is None,

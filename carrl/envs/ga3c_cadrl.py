@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 from scipy.special import expit
 
+from carrl.io import sha256_file
+
 from .dynamics import State
 from .opponents import Opponent, register_opponent
 
@@ -31,6 +33,7 @@ __all__ = [
     "INPUT_SIZE",
     "MAX_OTHERS",
     "WEIGHTS_PATH",
+    "WEIGHTS_SHA256",
     "build_inputs",
     "forward",
     "greedy_commands",
@@ -38,6 +41,8 @@ __all__ = [
 ]
 
 WEIGHTS_PATH = Path(__file__).resolve().parent / "data" / "ga3c_cadrl.npz"
+WEIGHTS_SHA256 = "0feb000b14ffc3f4bba08381bebc621cfbc4e9098f659da60afe0a2d9615f2a4"
+"""sha256 of the shipped weights file, as ``tools/extract_ga3c_weights.py`` writes it."""
 REGENERATE_HINT = (
     ".venv/bin/pip download --no-deps gym-collision-avoidance==0.0.3 -d /tmp/ga3c && "
     ".venv/bin/python tools/extract_ga3c_weights.py /tmp/ga3c"
@@ -129,6 +134,9 @@ def load_weights(path: str | Path | None = None) -> GA3CWeights:
 def _load_weights_cached(path: Path) -> GA3CWeights:
     if not path.is_file():
         raise FileNotFoundError(_weights_error(path, "is missing"))
+    if path == WEIGHTS_PATH and (digest := sha256_file(path)) != WEIGHTS_SHA256:
+        raise ValueError(_weights_error(path, f"was modified (sha256 {digest}, shipped "
+                                              f"{WEIGHTS_SHA256})"))
     try:
         with np.load(path, allow_pickle=False) as npz:
             arrays = {k: np.asarray(npz[k]) for k in npz.files}
