@@ -12,3 +12,6 @@ if "carrl/CollisionAvoidance-v0" not in registry:
         id="carrl/CollisionAvoidance-v0",
         entry_point="carrl.envs.collision_avoidance:CollisionAvoidanceEnv",
     )
+
+if "carrl/Highway-v0" not in registry:  # highway-env is imported only when the env is made
+    register(id="carrl/Highway-v0", entry_point="carrl.envs.highway:HighwayDriving")

@@ -174,6 +174,30 @@ CONFIGS: dict[str, TrainConfig] = {
             "collision rate on 400 held-out cases, evaluation time limit) is kept."
         ),
     ),
+    "highway": TrainConfig(
+        name="highway",
+        env="highway",
+        stem="highway_dqn",
+        net_arch=(256, 256),
+        total_timesteps=40_000,
+        # highway-env's documented DQN baseline (scripts/sb3_highway_dqn.py) as given.
+        dqn={
+            "learning_rate": 5e-4,
+            "buffer_size": 15_000,
+            "learning_starts": 200,
+            "batch_size": 32,
+            "gamma": 0.8,
+            "train_freq": 1,
+            "gradient_steps": 1,
+            "target_update_interval": 50,
+            "exploration_fraction": 0.7,
+        },
+        notes=(
+            "Ours, beyond the paper: carrl/Highway-v0 (highway-fast-v0 with the fixed Kinematics "
+            "observation of carrl.envs.highway, 5 cars x presence, x, y, vx, vy, flattened) and "
+            "highway-env's documented DQN baseline hyperparameters."
+        ),
+    ),
 }
 
 
@@ -213,6 +237,16 @@ def make_train_env(config: TrainConfig, seed: int, single_env: bool = False) -> 
             return env
 
         return DummyVecEnv([_single])
+    if config.env == "highway":
+
+        def _highway() -> gym.Env:
+            env = gym.make("carrl/Highway-v0", **config.env_kwargs)
+            env.action_space.seed(seed)
+            return env
+
+        venv = DummyVecEnv([_highway])
+        venv.seed(seed)
+        return venv
     if config.env == "collision-avoidance":
         from carrl.envs import CollisionAvoidanceVecEnv
 
