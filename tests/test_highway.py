@@ -197,7 +197,7 @@ def _sample_errors(rng, n, eps, p):
 @pytest.mark.parametrize("eps", [1.0, (5.0, 1.0), (300.0, 8.0)])  # the last one clips
 def test_ball_covers_the_true_observation(observations, p, eps):
     rng = np.random.default_rng(3)
-    obs = np.repeat(observations.astype(np.float64), 8, axis=0)
+    obs = np.repeat(observations.astype(np.float64), 8, axis=0)  # float64: see HighwaySensor
     e = SENSED_POSITIONS.error_radius(eps)
     delta = _sample_errors(rng, len(obs), e, p)
     seen = SENSED_POSITIONS.observe_np(obs, delta)

@@ -154,6 +154,10 @@ class HighwaySensor(Sensor):
     paper's per-dimension eps, made concrete: a metre sideways is a third of a lane) or one value
     per component. For ``p = inf`` it bounds each component, ``|d_j| <= eps_j``; for ``p = 1, 2``
     the weighted norm of the whole error, ``||delta / eps||_p <= 1``.
+
+    Work in float64 (as ``observe_np`` does on a float64 array): a float32 observation rounds the
+    moved entry by up to ``2**-25``, which is ``5e-5`` of the radius of a 0.1 m error (``0.1 / 200``
+    in observation units), more than ``Ball.contains``' relative slack of ``1e-6``.
     """
 
     name = "sensed-positions"
