@@ -180,7 +180,7 @@ CONFIGS: dict[str, TrainConfig] = {
         stem="highway_dqn",
         net_arch=(256, 256),
         total_timesteps=40_000,
-        # highway-env's documented DQN baseline (scripts/sb3_highway_dqn.py) as given.
+        # highway-env's documented DQN baseline (scripts/sb3_highway_dqn.py), 40k steps.
         dqn={
             "learning_rate": 5e-4,
             "buffer_size": 15_000,
@@ -195,7 +195,9 @@ CONFIGS: dict[str, TrainConfig] = {
         notes=(
             "Ours, beyond the paper: carrl/Highway-v0 (highway-fast-v0 with the fixed Kinematics "
             "observation of carrl.envs.highway, 5 cars x presence, x, y, vx, vy, flattened) and "
-            "highway-env's documented DQN baseline hyperparameters."
+            "highway-env's documented DQN baseline hyperparameters, for 40,000 steps instead of "
+            "the script's 20,000: at 20k the training collision rate (last 100 episodes) was "
+            "still 0.75 and falling, at 40k 0.42 (with 5 % exploration; greedy: 0.11)."
         ),
     ),
 }
