@@ -170,6 +170,32 @@ CONFIGS: dict[str, TrainConfig] = {
             "collision rate on 400 held-out cases, evaluation time limit) is kept."
         ),
     ),
+    "highway": TrainConfig(
+        name="highway",
+        env="highway",
+        stem="highway_dqn",
+        net_arch=(256, 256),
+        total_timesteps=40_000,
+        # highway-env's documented DQN baseline (scripts/sb3_highway_dqn.py), 40k steps.
+        dqn={
+            "learning_rate": 5e-4,
+            "buffer_size": 15_000,
+            "learning_starts": 200,
+            "batch_size": 32,
+            "gamma": 0.8,
+            "train_freq": 1,
+            "gradient_steps": 1,
+            "target_update_interval": 50,
+            "exploration_fraction": 0.7,
+        },
+        notes=(
+            "Ours, beyond the paper: carrl/Highway-v0 (highway-fast-v0 with the fixed Kinematics "
+            "observation of carrl.envs.highway, 5 cars x presence, x, y, vx, vy, flattened) and "
+            "highway-env's documented DQN baseline hyperparameters, for 40,000 steps instead of "
+            "the script's 20,000: at 20k the training collision rate (last 100 episodes) was "
+            "still 0.75 and falling, at 40k 0.42 (with 5 % exploration; greedy: 0.11)."
+        ),
+    ),
 }
 
 
@@ -209,6 +235,16 @@ def make_train_env(config: TrainConfig, seed: int, single_env: bool = False) -> 
             return env
 
         return DummyVecEnv([_single])
+    if config.env == "highway":
+
+        def _highway() -> gym.Env:
+            env = gym.make("carrl/Highway-v0", **config.env_kwargs)
+            env.action_space.seed(seed)
+            return env
+
+        venv = DummyVecEnv([_highway])
+        venv.seed(seed)
+        return venv
     if config.env == "collision-avoidance":
         return CollisionAvoidanceVecEnv(config.n_envs, seed=seed, **config.env_kwargs)
     raise ValueError(f"config {config.name!r} names unknown env {config.env!r}")
