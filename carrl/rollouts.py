@@ -107,6 +107,7 @@ def rollout(
     perturbation: Perturbation | None = None,
     *,
     keys: np.ndarray | None = None,
+    eps: Any = None,
     time_ratio: float = 8.0,
     orca_time_horizon: float = ORCA_TIME_HORIZON,
 ) -> Trajectories:
@@ -115,12 +116,14 @@ def rollout(
     ``policy``: a ``CARRLPolicy`` (its bounds and certified flags are recorded) or a DQN (played
     nominally). ``perturbation``: what the sensor gets wrong (``None``: nothing); its noise
     streams are keyed by ``keys`` ``(N, 2)`` (default ``(0, i)``), so the same call gives the
-    same episodes and a sweep's episode ``(s, e)`` is replayed with key ``(s, e)``.
+    same episodes and a sweep's episode ``(s, e)`` is replayed with key ``(s, e)``. ``eps``: the
+    policy's radius per episode (``(N,)`` or ``(N, k)`` sensor errors; default the policy's own),
+    so one batch can play the same case at several ``eps`` (Fig. 6).
     """
     cases = validate_cases(cases)
     env = BatchedCollisionAvoidance(cases, opponents, time_ratio=time_ratio,
                                     orca_time_horizon=orca_time_horizon)
-    result = run_episodes(env, as_policy(policy), perturbation, keys=keys,
+    result = run_episodes(env, as_policy(policy), perturbation, keys=keys, eps=eps,
                           default_action=len(ACTIONS) // 2, record=True,
                           record_info=("positions",))
     rec = result.record

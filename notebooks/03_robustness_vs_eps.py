@@ -13,156 +13,361 @@
 # %% [markdown]
 # # Robustness vs ε under attacks and noise (Fig. 3)
 #
-# The paper's main result. The other agent's observed position is perturbed, either by the
+# The paper's main result. A sensor error moves the other agent's *sensed position*: either the
 # targeted fast gradient sign attack FGST on the nominal network (magnitude `eps_adv`: the
-# observation is pushed to the corner of the `eps_adv` box that makes the nominally worst action
-# look best) or by uniform noise `U[-sigma, sigma]`. CARRL with robustness radius ε acts on
-# certified lower bounds over the ε-box around what it observes; ε = 0 is the nominal DQN.
-#
-# The paper (Fig. 3, 5 seeds x 100 episodes per point): *collisions fall as ε grows* under every
-# perturbation; *the reward rises for ε below about 0.1-0.2 m and drops beyond*, where the agent
-# becomes so cautious that it "runs away" and times out; the gain is largest under the strongest
-# perturbations (the curves `eps_adv = 0.23 m`, `sigma = 0.55 m`); and CARRL costs little
-# reward without perturbation. Reward here is the sparse episode reward: +1 at the goal,
+# sensed position is pushed to the corner of the `eps_adv` box that makes the nominally worst
+# action look best) or uniform noise `U[-sigma, sigma]` on each coordinate. CARRL with
+# robustness radius ε acts on certified lower bounds of the Q-values over the ε-box around what
+# it observes; ε = 0 is the nominal DQN. Reward is the sparse episode reward: +1 at the goal,
 # -0.25 on collision, 0 on a timeout.
 #
-# Opponents: the paper's evaluation cycle (`mixed`: the other agent's policy cycles with the case
-# index over `carrl.envs.MIXED_CYCLE`, listed below). CARRL uses CROWN bounds with the L∞ ball.
+# **Protocol** (`carrl.protocol`, the paper's Sec. 4.1 in `full` mode): every point averages
+# 5 seeds x 100 episodes of the paper's own test cases (seed file k, its first 100 cases in
+# order), the other agent's policy cycling with the case index over static, non-cooperative,
+# ORCA and GA3C-CADRL; the same episodes at every point (common random numbers).
+# **Bounds: Fast-Lin** (the paper's relaxation, eq. 5-9) on an L∞ ball, for every figure and
+# claim on this page unless a section says otherwise; CROWN (our extension) and PGD (ours) have
+# their own sections.
 #
-# What is perturbed: the other agent's position *as sensed*, `carrl.envs.SENSED_POSITION`: its
-# two ego-frame coordinates `p_par`, `p_orth` and the surface gap `dist_to_other` that the
-# observation computes from them; CARRL's ε covers the same three inputs. The paper perturbs
-# "the other agent's position"; perturbing only the two coordinates leaves the gap telling the
-# network the true distance. The last section measures that variant: the attack then barely
-# hurts the nominal DQN and CARRL has nothing to correct.
+# **What is perturbed** (`carrl.envs.SENSED_POSITION`): the other agent's ego-frame position
+# `p_par, p_orth`; the surface gap `dist_to_other` that the observation derives from it is
+# recomputed from the moved position, so every observation is one a real sensor could produce.
+# CARRL's box covers it: ε on `p_par, p_orth` and √2 ε on the gap (the gap moves by at most the
+# position error's Euclidean length).
 
 # %% tags=["parameters"]
-mode = "quick"
-out_dir = "book/_generated"
-model_name = "collision-avoidance"
-opponent = "mixed"
+mode: str = "full"  # "smoke" (seconds), "quick" (minutes) or "full" (the paper's protocol)
+out_dir: str = "book/_generated"  # folder for figures/ and records/
+model_name: str = "collision-avoidance"  # a shipped model name or the path of an SB3 .zip
+opponent: str = "mixed"  # "mixed" (the paper's cycle), "static", "noncoop", "orca" or "ga3c"
+n_jobs: int = 2  # joblib workers for the sweeps (1: in this process)
 
 # %%
 # %matplotlib inline
+import numpy as np
 import pandas as pd
 import torch
 from IPython.display import Markdown, display
 
+from carrl.claims import (
+    Claim,
+    Estimate,
+    at_most,
+    claims_table,
+    higher_than,
+    largest,
+    lower_than,
+    write_record,
+)
 from carrl.envs import MIXED_CYCLE
-from carrl.evaluate import FIG3_GRID, summarize, sweep
+from carrl.evaluate import summarize, sweep
 from carrl.plots import robustness_vs_eps, save_figure
+from carrl.protocol import CLAIMS, check_mode, fig3_config, grid, paper_label, with_unperturbed
 
-if mode not in ("smoke", "quick", "full"):
-    raise ValueError(f"unknown mode {mode!r}")
+check_mode(mode)
 torch.set_num_threads(1)
-# The grid of the Fig. 3 and Fig. 4 pages (one definition: 04 hits 03's sweep cache).
-GRID = FIG3_GRID[mode]
-common = {"seeds": GRID["seeds"], "episodes_per_seed": GRID["episodes"], "opponent": opponent,
-          "method": "crown", "progress": False}
-df = sweep(model_name, "carrl/CollisionAvoidance-v0", GRID["eps"],
-           {"fgst": GRID["fgst"], "uniform": GRID["uniform"]}, **common)
-summary = summarize(df)
+GRID = grid(mode)
+POINT = ["perturbation", "magnitude", "eps"]
+config = fig3_config(mode, model_name, opponent=opponent)
+df = sweep(config, n_jobs=n_jobs, progress=False)
+summary = with_unperturbed(summarize(df))
+summary_nb = with_unperturbed(summarize(df[~df["blocked"]]))
+blocked = df.groupby(POINT)["blocked"].sum()
+per_point = df.groupby(POINT).size()
+paper_column = paper_label({"model": model_name, "seeds": len(GRID.seeds),
+                            "episodes": GRID.episodes, "opponent": opponent,
+                            "method": config.method, "cases": "paper"})
 display(Markdown(
-    f"{len(df):,} episodes: {len(GRID['eps'])} values of ε x "
-    f"{len(GRID['fgst']) + len(GRID['uniform'])} perturbations x {len(GRID['seeds'])} seeds x "
-    f"{GRID['episodes']} episodes ({mode} mode; the paper's protocol is 5 x 100 per point, "
-    f"`make figures FULL=1`). Opponents: "
-    + (", ".join(MIXED_CYCLE) + " by case index." if opponent == "mixed" else f"{opponent}.")))
+    f"{len(df):,} episodes ({mode} mode): {len(GRID.eps)} values of ε x "
+    f"{len(config.perturbations)} perturbations (none, FGST {list(GRID.fgst)} m, noise "
+    f"{list(GRID.uniform)} m) x {len(GRID.seeds)} seeds x {GRID.episodes} episodes. "
+    "Opponents: " + (", ".join(MIXED_CYCLE) + " by case index" if opponent == "mixed"
+                     else opponent) + f". Bounds: {config.method}. "
+    f"In every point, **{int(blocked.max())} of {int(per_point.max())}** episodes put a static "
+    "other agent on (or within both radii of) the RL agent's goal, where no policy can arrive "
+    "(column `blocked`); they are kept, as in the paper's evaluation, and the tables below also "
+    "give the numbers without them."))
 
 # %% [markdown]
-# ## Fig. 3: collisions and reward vs ε
+# ## Fig. 3: collisions and reward vs ε (Fast-Lin)
 #
-# (a, b) under the FGST attack, (c, d) under uniform noise, one line per magnitude; the error
-# bars are 95 % bootstrap confidence intervals of the mean over episodes (lines are shifted
-# slightly sideways so that their bars stay visible).
+# (a, b) under the FGST attack, (c, d) under uniform noise, one line per magnitude (the
+# magnitude-0 line of both rows is the unperturbed sweep); error bars are 95 % bootstrap
+# intervals of the mean over episodes (lines are shifted slightly sideways so that their bars
+# stay visible).
 
 # %%
 fig = robustness_vs_eps(summary, ("fgst", "uniform"), ("collided", "reward"))
 save_figure(fig, out_dir, "03_fig3_robustness_vs_eps")
 fig
 
+
 # %% [markdown]
-# ## The paper's claims, checked on these numbers
+# ## Key numbers, with and without the blocked episodes
 #
-# For each perturbation: collisions and reward of the nominal DQN (ε = 0), of CARRL at the
-# reward-maximising ε, and at the largest ε of the grid.
+# For the unperturbed sweep and the magnitudes the paper names: the nominal DQN (ε = 0), CARRL
+# at the reward-maximising ε of the grid ("best ε"), and at the largest ε of the grid.
 
 # %%
-def claims(summary: pd.DataFrame) -> pd.DataFrame:
+def point(s: pd.DataFrame, kind: str, magnitude: float, eps: float) -> pd.Series:
+    rows = s[(s["perturbation"] == kind) & np.isclose(s["magnitude"], magnitude)
+             & np.isclose(s["eps"], eps)]
+    if len(rows) != 1:
+        raise ValueError(f"no single summary row for {kind} {magnitude} eps {eps}")
+    return rows.iloc[0]
+
+
+def best_row(s: pd.DataFrame, kind: str, magnitude: float) -> pd.Series:
+    rows = s[(s["perturbation"] == kind) & np.isclose(s["magnitude"], magnitude)]
+    rows = rows.sort_values("eps")
+    return rows.loc[rows["reward_mean"].idxmax()]
+
+
+NAMED = [("none", 0.0)] + [("fgst", m) for m in GRID.named_fgst] + \
+    [("uniform", m) for m in GRID.named_uniform]
+EPS_MAX = max(GRID.eps)
+
+
+def key_numbers(s: pd.DataFrame) -> pd.DataFrame:
     rows = []
-    for (kind, magnitude), g in summary.groupby(["perturbation", "magnitude"]):
-        g = g.sort_values("eps")
-        nominal, last = g.iloc[0], g.iloc[-1]
-        best = g.loc[g["reward_mean"].idxmax()]
-        rows.append({
-            "perturbation": kind, "magnitude (m)": magnitude,
-            "collisions % (ε=0)": 100 * nominal["collided_mean"],
-            "best ε (m)": best["eps"],
-            "collisions % (best ε)": 100 * best["collided_mean"],
-            f"collisions % (ε={last['eps']:g})": 100 * last["collided_mean"],
-            "reward (ε=0)": nominal["reward_mean"],
-            "reward (best ε)": best["reward_mean"],
-            f"reward (ε={last['eps']:g})": last["reward_mean"],
-        })
-    return pd.DataFrame(rows).set_index(["perturbation", "magnitude (m)"])
+    for kind, m in NAMED:
+        nominal, best, last = point(s, kind, m, 0.0), best_row(s, kind, m), \
+            point(s, kind, m, EPS_MAX)
+        rows.append({"perturbation": kind, "magnitude (m)": m, "n": int(nominal["n"]),
+                     "collisions % (ε=0)": 100 * nominal["collided_mean"],
+                     "best ε (m)": best["eps"],
+                     "collisions % (best ε)": 100 * best["collided_mean"],
+                     f"collisions % (ε={EPS_MAX:g})": 100 * last["collided_mean"],
+                     "reward (ε=0)": nominal["reward_mean"],
+                     "reward (best ε)": best["reward_mean"],
+                     f"reward (ε={EPS_MAX:g})": last["reward_mean"],
+                     f"timeouts % (ε={EPS_MAX:g})": 100 * last["timed_out_mean"]})
+    return pd.DataFrame(rows)
 
 
-table = claims(summary)
-display(table.round({c: 1 if c.startswith("collisions") else 3 for c in table.columns}))
-strong = table.loc[("fgst", max(GRID["fgst"]))]
-display(Markdown(
-    f"Under the strongest FGST attack of the grid (eps_adv = {max(GRID['fgst'])} m) the nominal "
-    f"DQN collides in **{strong['collisions % (ε=0)']:.0f} %** of the episodes; CARRL at "
-    f"ε = {strong['best ε (m)']:g} m in **{strong['collisions % (best ε)']:.0f} %**, with "
-    f"reward {strong['reward (ε=0)']:.2f} -> {strong['reward (best ε)']:.2f}. "
-    + ("Quick mode uses few episodes per point: differences within the error bars are noise; "
-       "the full mode narrows them." if mode != "full" else "")))
+numbers_all = key_numbers(summary).assign(episodes="all")
+numbers_nb = key_numbers(summary_nb).assign(episodes="without blocked")
+key_table = pd.concat([numbers_all, numbers_nb]).set_index(
+    ["episodes", "perturbation", "magnitude (m)"])
+display(key_table.round({c: 1 if "%" in c else 3 for c in key_table.columns}))
+
 
 # %% [markdown]
-# ## Beyond the paper: the same under PGD
+# ## The paper's claims, computed
 #
-# The peers (SA-DQN, RADIAL-RL, WocaR-RL) evaluate against projected gradient descent, the
-# iterated FGST projected onto the `eps_adv` box: a stronger attack than FGST's single step.
+# Each claim is decided by the rule in its row, on all episodes (as the paper counted them);
+# the last column applies the same rule without the blocked episodes. Intervals are 95 %
+# bootstrap intervals of each point's mean (per point, not paired: a conservative comparison).
+# "Best ε" is the reward-maximising ε of the grid, the paper's `eps_best` (Fig. 4).
 
 # %%
-pgd_magnitudes = {"smoke": [0.23], "quick": [0.17, 0.23], "full": [0.1, 0.17, 0.23, 0.3]}[mode]
-df_pgd = sweep(model_name, "carrl/CollisionAvoidance-v0", GRID["eps"], {"pgd": pgd_magnitudes},
-               pgd_steps=10, **common)
+def reward_drop(frame: pd.DataFrame, eps: float) -> Estimate:
+    """Unperturbed reward at ε = 0 minus at ``eps``, paired by episode, with its interval."""
+    none = frame[frame["perturbation"] == "none"].set_index(["seed", "episode"])
+    diff = (none.loc[none["eps"] == 0.0, "reward"]
+            - none.loc[np.isclose(none["eps"], eps), "reward"]).rename("drop")
+    row = summarize(diff.reset_index().assign(perturbation="none"), by=("perturbation",),
+                    metrics=("drop",)).iloc[0]
+    return Estimate.of(row, "drop")
+
+
+def fig3_claims(s: pd.DataFrame, frame: pd.DataFrame) -> list[Claim]:
+    est = Estimate.of
+    claims = []
+    base = point(s, "none", 0.0, 0.0)
+    for kind, m in GRID.strongest.items():
+        nominal = point(s, kind, m, 0.0)
+        claims.append(Claim.judged(
+            "Fig. 3a/c", CLAIMS["fig3_nominal"],
+            f"{kind} {m:g} m: collisions {est(nominal, 'collided').text(100, 1, ' %')} vs "
+            f"{est(base, 'collided').text(100, 1, ' %')} unperturbed (ε = 0)",
+            higher_than(est(nominal, "collided"), est(base, "collided")),
+            "nominal DQN's collisions under the strongest named magnitude vs unperturbed"))
+    for kind, m in NAMED[1:]:
+        nominal, best = point(s, kind, m, 0.0), best_row(s, kind, m)
+        claims.append(Claim.judged(
+            "Fig. 3a/c", CLAIMS["fig3_collisions"],
+            f"{kind} {m:g} m: collisions {est(nominal, 'collided').text(100, 1, ' %')} at ε = 0, "
+            f"{est(best, 'collided').text(100, 1, ' %')} at best ε = {best['eps']:g} m",
+            lower_than(est(best, "collided"), est(nominal, "collided")),
+            "collisions at the best ε vs ε = 0"))
+    for kind, m in NAMED[1:]:
+        nominal, best = point(s, kind, m, 0.0), best_row(s, kind, m)
+        claims.append(Claim.judged(
+            "Fig. 3b/d", CLAIMS["fig3_reward"],
+            f"{kind} {m:g} m: reward {est(nominal, 'reward').text()} at ε = 0, "
+            f"{est(best, 'reward').text()} at best ε = {best['eps']:g} m",
+            higher_than(est(best, "reward"), est(nominal, "reward")),
+            "reward at the best ε vs ε = 0"))
+    for kind, strongest in GRID.strongest.items():
+        gains = {}
+        for m in sorted(s.loc[s["perturbation"] == kind, "magnitude"].unique()):
+            gains[float(m)] = float(point(s, kind, m, 0.0)["collided_mean"]
+                                    - best_row(s, kind, m)["collided_mean"])
+        claims.append(Claim.judged(
+            "Fig. 3a/c", CLAIMS["fig3_strongest"],
+            f"{kind}: collision reduction (ε = 0 -> best ε), percentage points: "
+            + ", ".join(f"{m:g} m: {100 * g:.1f}" for m, g in gains.items()),
+            largest(gains, float(strongest)),
+            f"collision reduction at {strongest:g} m among the {kind} magnitudes"))
+    drop = reward_drop(frame, 0.1)
+    claims.append(Claim.judged(
+        "Fig. 3b/d", CLAIMS["fig3_unperturbed"],
+        f"reward drop ε = 0 -> 0.1 m without perturbation: {drop.text()} (paired)",
+        at_most(drop, 0.05, 0.10), "unperturbed reward drop at ε = 0.1 m"))
+    for kind, m in [("none", 0.0), *GRID.strongest.items()]:
+        best, last = best_row(s, kind, m), point(s, kind, m, EPS_MAX)
+        claims.append(Claim.judged(
+            "Fig. 3b/d", CLAIMS["fig3_runs_away"],
+            f"{kind} {m:g} m: reward {est(best, 'reward').text()} at best ε = {best['eps']:g} m, "
+            f"{est(last, 'reward').text()} at ε = {EPS_MAX:g} m (timeouts "
+            f"{100 * last['timed_out_mean']:.1f} %)",
+            lower_than(est(last, "reward"), est(best, "reward")),
+            f"reward at ε = {EPS_MAX:g} m vs the best ε"))
+    return claims
+
+
+claims = fig3_claims(summary, df)
+claims_nb = fig3_claims(summary_nb, df[~df["blocked"]])
+table = claims_table(claims, paper_column)
+table["verdict without blocked"] = [c.verdict for c in claims_nb]
+display(table.style.hide(axis="index"))
+display(Markdown(
+    "Verdicts: " + ", ".join(f"**{(table['verdict'] == v).sum()} {v}**"
+                             for v in ("reproduced", "partly", "not reproduced")) + "."
+    + ("" if mode == "full" else f" ({mode} mode: few episodes per point, so wide intervals; "
+       "the paper's protocol is `mode = \"full\"`.)")))
+
+# %% [markdown]
+# ## Our extension: CROWN bounds beside Fast-Lin
+#
+# CROWN (Zhang et al. 2018) chooses the lower slope of every unstable ReLU adaptively instead
+# of Fast-Lin's fixed `u / (u - l)`; its bounds are usually tighter. Does that change the
+# collision curves? The same episodes at the paper's named magnitudes, Fast-Lin vs CROWN:
+# per point the difference in collisions (percentage points, paired by episode, 95 % interval)
+# and how many episodes end differently.
+
+# %%
+crown_config = fig3_config(mode, model_name, opponent=opponent, method="crown",
+                           perturbations=GRID.named_perturbations())
+df_crown = sweep(crown_config, n_jobs=n_jobs, progress=False)
+paired = df_crown.merge(df, on=[*POINT, "seed", "episode"], suffixes=("_crown", "_fastlin"))
+if len(paired) != len(df_crown):
+    raise RuntimeError("the CROWN sweep's episodes are not a subset of the Fast-Lin sweep's")
+paired["diff"] = paired["collided_crown"].astype(float) - paired["collided_fastlin"]
+paired["changed"] = ((paired["collided_crown"] != paired["collided_fastlin"])
+                     | (paired["reached_goal_crown"] != paired["reached_goal_fastlin"]))
+crown_summary = summarize(paired, by=POINT, metrics=("diff", "changed", "collided_fastlin",
+                                                     "collided_crown"))
+crown_table = pd.DataFrame({
+    "perturbation": crown_summary["perturbation"],
+    "magnitude (m)": crown_summary["magnitude"],
+    "ε (m)": crown_summary["eps"],
+    "collisions % Fast-Lin": 100 * crown_summary["collided_fastlin_mean"],
+    "collisions % CROWN": 100 * crown_summary["collided_crown_mean"],
+    "CROWN - Fast-Lin (pp)": 100 * crown_summary["diff_mean"],
+    "interval (pp)": [f"[{100 * lo:.1f}, {100 * hi:.1f}]" for lo, hi in
+                      zip(crown_summary["diff_lo"], crown_summary["diff_hi"], strict=True)],
+    "episodes ending differently %": 100 * crown_summary["changed_mean"],
+})
+display(crown_table.pivot_table(index="ε (m)", columns=["perturbation", "magnitude (m)"],
+                                values="CROWN - Fast-Lin (pp)").round(1))
+separated = crown_summary[(crown_summary["diff_lo"] > 0) | (crown_summary["diff_hi"] < 0)]
+nominal_same = bool((paired.loc[paired["eps"] == 0, "diff"] == 0).all())
+display(Markdown(
+    f"Over {len(crown_summary)} points, the largest difference in collisions is "
+    f"**{100 * crown_summary['diff_mean'].abs().max():.1f} percentage points**; "
+    f"**{len(separated)}** points have a paired interval that excludes 0; "
+    f"{100 * paired['changed'].mean():.1f} % of the episodes end differently overall "
+    f"(at ε = 0 both are the nominal DQN: identical episodes: {nominal_same}). "
+    + ("CROWN does not change the collision curves beyond noise." if len(separated) == 0 else
+       "CROWN changes the collision curve at the points listed below.")))
+if len(separated):
+    display(crown_table.loc[separated.index].round(1))
+
+# %% [markdown]
+# ## Beyond the paper: PGD (Fast-Lin)
+#
+# The peers (SA-DQN, RADIAL-RL, WocaR-RL) evaluate against projected gradient descent: FGST's
+# targeted loss, iterated (10 steps) and projected onto the `eps_adv` box of the position
+# error, through the same sensor model; a stronger attack than FGST's single step. At the
+# paper's named FGST magnitudes:
+
+# %%
+pgd_config = fig3_config(mode, model_name, opponent=opponent,
+                         perturbations={"pgd": list(GRID.named_fgst)})
+df_pgd = sweep(pgd_config, n_jobs=n_jobs, progress=False)
 summary_pgd = summarize(df_pgd)
-fig = robustness_vs_eps(summary_pgd, ("pgd",), ("collided", "reward"))
+fig = robustness_vs_eps(pd.concat([summary_pgd, with_unperturbed(summary, ("pgd",))
+                                   .query("perturbation == 'pgd'")]),
+                        ("pgd",), ("collided", "reward"))
 save_figure(fig, out_dir, "03_pgd_robustness_vs_eps")
 fig
 
 # %%
-both = pd.concat([table, claims(summary_pgd)])
-attack_rows = both.loc[["fgst", "pgd"]]
-attack_rows = attack_rows[attack_rows.index.get_level_values(1).isin(pgd_magnitudes)]
-display(attack_rows[["collisions % (ε=0)", "best ε (m)", "collisions % (best ε)",
-                     "reward (ε=0)", "reward (best ε)"]].round(3))
+attack_rows = []
+for m in GRID.named_fgst:
+    for kind, s in (("fgst", summary), ("pgd", summary_pgd)):
+        nominal, best = point(s, kind, m, 0.0), best_row(s, kind, m)
+        attack_rows.append({"attack": kind, "eps_adv (m)": m,
+                            "collisions % (ε=0)": 100 * nominal["collided_mean"],
+                            "best ε (m)": best["eps"],
+                            "collisions % (best ε)": 100 * best["collided_mean"],
+                            "reward (ε=0)": nominal["reward_mean"],
+                            "reward (best ε)": best["reward_mean"]})
+attacks = pd.DataFrame(attack_rows).set_index(["eps_adv (m)", "attack"])
+display(attacks.round(3))
 
 # %% [markdown]
-# ## Why the gap is perturbed with the position
+# ## Why the gap moves with the position: other sensor models (comparison only)
 #
-# The same sweep with only the two position coordinates perturbed (and ε on those two only),
-# at the strongest magnitudes of the grid. The observation's gap `dist_to_other` stays true, and
-# the trained network leans on it.
+# **Not the default.** The same sweep (Fast-Lin) at the strongest named magnitudes with two
+# other conventions: `position-only` moves `p_par, p_orth` and leaves the gap true (an
+# observation no sensor could produce: the gap tells the network the true distance; CARRL's ε
+# on the two coordinates only), and `independent-gap` moves the gap by its own, independent
+# error (CARRL's ε on all three). Collisions in %:
 
 # %%
-from carrl.envs import OTHER_POSITION
-
-strongest = {"fgst": [max(GRID["fgst"])], "uniform": [max(GRID["uniform"])]}
-variants = {
-    "position + gap (default)": summarize(df[df.magnitude.isin(sum(strongest.values(), []))
-                                             & df.perturbation.isin(list(strongest))]),
-    "position only": summarize(sweep(model_name, "carrl/CollisionAvoidance-v0", GRID["eps"],
-                                     strongest, perturbed=OTHER_POSITION, **common)),
-}
-rows = [
-    {"perturbed": name, "perturbation": f"{kind} {magnitude:g} m", "ε (m)": eps,
+strongest = {kind: [m] for kind, m in GRID.strongest.items()}
+sensor_frames = {"sensed-position (default)": df[
+    df["eps"].isin(GRID.comparison_eps)
+    & df[["perturbation", "magnitude"]].apply(tuple, axis=1).isin(
+        [(k, m[0]) for k, m in strongest.items()])]}
+for sensor in ("position-only", "independent-gap"):
+    sensor_frames[sensor] = sweep(
+        fig3_config(mode, model_name, opponent=opponent, sensor=sensor, perturbations=strongest,
+                    eps=GRID.comparison_eps), n_jobs=n_jobs, progress=False)
+sensor_rows = [
+    {"sensor model": name, "perturbation": f"{kind} {magnitude:g} m", "ε (m)": eps,
      "collisions %": 100 * collided}
-    for name, summary_v in variants.items()
-    for kind, magnitude, eps, collided in summary_v[
+    for name, frame in sensor_frames.items()
+    for kind, magnitude, eps, collided in summarize(frame)[
         ["perturbation", "magnitude", "eps", "collided_mean"]].itertuples(index=False)
 ]
-display(pd.DataFrame(rows).pivot_table(index="ε (m)", columns=["perturbed", "perturbation"],
-                                       values="collisions %").round(1))
+sensor_table = pd.DataFrame(sensor_rows)
+display(sensor_table.pivot_table(index="ε (m)", columns=["perturbation", "sensor model"],
+                                 values="collisions %").round(1))
+
+# %%
+record = write_record(out_dir, "03_robustness_vs_eps", {
+    "mode": mode,
+    "method": config.method,
+    "grid": {"eps": GRID.eps, "fgst": GRID.fgst, "uniform": GRID.uniform,
+             "seeds": GRID.seeds, "episodes": GRID.episodes},
+    "episodes": len(df),
+    "blocked_per_point": int(blocked.max()),
+    "episodes_per_point": int(per_point.max()),
+    "curves": summary[[*POINT, "n", "collided_mean", "collided_lo", "collided_hi",
+                       "reward_mean", "reward_lo", "reward_hi", "timed_out_mean"]],
+    "curves_without_blocked": summary_nb[[*POINT, "n", "collided_mean", "reward_mean"]],
+    "key_numbers": key_table.reset_index(),
+    "crown_vs_fastlin": crown_summary[[*POINT, "n", "collided_fastlin_mean",
+                                       "collided_crown_mean", "diff_mean", "diff_lo", "diff_hi",
+                                       "changed_mean"]],
+    "crown_nominal_identical": nominal_same,
+    "attacks": attacks.reset_index(),
+    "sensor_models": sensor_table,
+    "claims_without_blocked": [c.verdict for c in claims_nb],
+    "paper_column": paper_column,
+}, claims)
+display(Markdown(f"Key numbers of this page: `{record.name}` (in `{record.parent}`)."))

@@ -15,67 +15,105 @@
 #
 # The paper's Fig. 4 takes, for every perturbation magnitude of Fig. 3, the robustness ε that
 # maximises the mean reward, `eps_best = argmax_eps R(eps, eps_adv)`, and finds that (a) under
-# the FGST attack the best ε *grows linearly* with the attack magnitude `eps_adv`, while (b)
-# under uniform noise there is *no such correlation*: "an adversary chooses an input state on
-# the perimeter of the ε-ball, whereas uniform noise samples from inside the ε-ball".
+# the FGST attack the best ε is *linearly correlated* with the attack magnitude `eps_adv`,
+# while (b) under uniform noise there is *no such correlation*: "an adversary chooses an input
+# state on the perimeter of the ε-ball, whereas uniform noise samples from inside the ε-ball".
 #
-# We compute the same from the Fig. 3 sweep (same grid, read from the sweep cache when the
-# Fig. 3 page ran first), with a bootstrap interval of the argmax (episodes resampled within each
-# grid point) and a least-squares line with Pearson's r. Ties go to the smallest ε.
+# We compute the same from the Fig. 3 sweep: the same `SweepConfig` (`carrl.protocol`), so it
+# is read from the sweep cache when the Fig. 3 page ran first. **Bounds: Fast-Lin** (the
+# paper's), L∞ ball, the paper's own test cases, 5 x 100 episodes per point in `full` mode.
+# Magnitude 0 of both kinds is the unperturbed sweep. Intervals come from a paired bootstrap
+# over the evaluation episodes (`carrl.best_eps`: each replicate resamples the episodes once for
+# every grid point, since every point plays the same episodes, and recomputes every best ε and
+# Pearson's r). Ties go to the smallest ε; a best ε that is the same at every magnitude counts
+# as r = 0 (no linear relation).
 
 # %% tags=["parameters"]
-mode = "quick"
-out_dir = "book/_generated"
-model_name = "collision-avoidance"
-opponent = "mixed"
+mode: str = "full"  # "smoke" (seconds), "quick" (minutes) or "full" (the paper's protocol)
+out_dir: str = "book/_generated"  # folder for figures/ and records/
+model_name: str = "collision-avoidance"  # a shipped model name or the path of an SB3 .zip
+opponent: str = "mixed"  # "mixed" (the paper's cycle), "static", "noncoop", "orca" or "ga3c"
+n_jobs: int = 2  # joblib workers for the sweep (1: in this process)
+n_boot: int = 2000  # bootstrap replicates for the intervals
 
 # %%
 # %matplotlib inline
-import numpy as np
 import torch
 from IPython.display import Markdown, display
 
-from carrl.evaluate import FIG3_GRID, best_eps, sweep
+from carrl.best_eps import best_eps_bootstrap
+from carrl.claims import Claim, Estimate, claims_table, correlated, uncorrelated, write_record
+from carrl.evaluate import sweep
 from carrl.plots import best_eps_vs_magnitude, save_figure
+from carrl.protocol import CLAIMS, check_mode, fig3_config, grid, paper_label, with_unperturbed
 
-if mode not in ("smoke", "quick", "full"):
-    raise ValueError(f"unknown mode {mode!r}")
+check_mode(mode)
 torch.set_num_threads(1)
-# The grid of the Fig. 3 and Fig. 4 pages (one definition: 04 hits 03's sweep cache).
-GRID = FIG3_GRID[mode]
-df = sweep(model_name, "carrl/CollisionAvoidance-v0", GRID["eps"],
-           {"fgst": GRID["fgst"], "uniform": GRID["uniform"]}, seeds=GRID["seeds"],
-           episodes_per_seed=GRID["episodes"], opponent=opponent, method="crown", progress=False)
-best = best_eps(df, metric="reward")
+GRID = grid(mode)
+config = fig3_config(mode, model_name, opponent=opponent)
+df = sweep(config, n_jobs=n_jobs, progress=False)
+frame = with_unperturbed(df)
+best = best_eps_bootstrap(frame, n_boot=n_boot, seed=0)
+best_nb = best_eps_bootstrap(frame[~frame["blocked"]], n_boot=n_boot, seed=0)
+paper_column = paper_label({"model": model_name, "seeds": len(GRID.seeds),
+                            "episodes": GRID.episodes, "opponent": opponent,
+                            "method": config.method, "cases": "paper"})
 
 # %% [markdown]
-# ## Fig. 4: best ε vs perturbation magnitude
+# ## Fig. 4: best ε vs perturbation magnitude (Fast-Lin)
 
 # %%
-fig = best_eps_vs_magnitude(best, ("fgst", "uniform"))
+fig = best_eps_vs_magnitude(best.table, ("fgst", "uniform"))
 save_figure(fig, out_dir, "04_fig4_best_eps")
 fig
 
 # %%
-display(best[["perturbation", "magnitude", "best_eps", "best_eps_lo", "best_eps_hi",
-              "best_reward"]].round(3).set_index(["perturbation", "magnitude"]))
+shown = best.table.merge(best_nb.table[["perturbation", "magnitude", "best_eps"]],
+                         on=["perturbation", "magnitude"], suffixes=("", " without blocked"))
+display(shown.set_index(["perturbation", "magnitude"]).round(3))
 
+
+# %% [markdown]
+# ## The paper's claims, computed
 
 # %%
-def pearson(kind: str) -> float:
-    rows = best[best["perturbation"] == kind]
-    x, y = rows["magnitude"].to_numpy(float), rows["best_eps"].to_numpy(float)
-    if len(x) < 2 or np.ptp(x) == 0 or np.ptp(y) == 0:
-        return float("nan")
-    return float(np.corrcoef(x, y)[0, 1])
+def r_of(result, kind: str) -> Estimate:
+    row = result.r.set_index("perturbation").loc[kind]
+    return Estimate(row["r"], row["r_lo"], row["r_hi"])
 
 
-r_fgst, r_noise = pearson("fgst"), pearson("uniform")
+def fig4_claims(result) -> list[Claim]:
+    r_fgst, r_noise = r_of(result, "fgst"), r_of(result, "uniform")
+    return [
+        Claim.judged("Fig. 4a", CLAIMS["fig4_fgst"], f"Pearson r = {r_fgst.text(digits=2)}",
+                     correlated(r_fgst), "Pearson's r of best ε vs eps_adv (FGST)"),
+        Claim.judged("Fig. 4b", CLAIMS["fig4_noise"], f"Pearson r = {r_noise.text(digits=2)}",
+                     uncorrelated(r_noise), "Pearson's r of best ε vs sigma (noise)"),
+    ]
+
+
+claims, claims_nb = fig4_claims(best), fig4_claims(best_nb)
+table = claims_table(claims, paper_column)
+table["ours without blocked"] = [c.ours for c in claims_nb]
+table["verdict without blocked"] = [c.verdict for c in claims_nb]
+display(table.style.hide(axis="index"))
+display(best.r.set_index("perturbation").round(3))
 display(Markdown(
-    f"Pearson's r between the magnitude and the best ε: **{r_fgst:.2f}** under FGST "
-    f"(paper: a linear correlation), **{r_noise:.2f}** under uniform noise (paper: none). "
-    f"(NaN: the best ε does not vary over the grid.) The argmax of a noisy reward curve is itself "
-    f"noisy, see the intervals; with {len(GRID['seeds'])} x {GRID['episodes']} episodes per point "
-    + ("this is a quick-mode estimate, too noisy to confirm or refute the paper's correlation on "
-       "its own; `make figures FULL=1` runs the paper's 5 x 100." if mode != "full"
-       else "(the paper's protocol).")))
+    f"{len(GRID.seeds)} x {GRID.episodes} episodes per point ({mode} mode"
+    + ("; the paper's protocol)." if mode == "full" else
+       "; the paper's protocol is `mode = \"full\"`: fewer episodes give wider intervals).")
+    + " The argmax of a noisy reward curve is itself noisy: see the intervals of the best ε."))
+
+# %%
+record = write_record(out_dir, "04_best_eps_correlation", {
+    "mode": mode,
+    "method": config.method,
+    "n_boot": n_boot,
+    "best_eps": best.table,
+    "best_eps_without_blocked": best_nb.table,
+    "correlation": best.r,
+    "correlation_without_blocked": best_nb.r,
+    "claims_without_blocked": [c.verdict for c in claims_nb],
+    "paper_column": paper_column,
+}, claims)
+display(Markdown(f"Key numbers of this page: `{record.name}` (in `{record.parent}`)."))

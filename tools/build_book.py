@@ -89,10 +89,11 @@ def present(notebook: nbformat.NotebookNode) -> nbformat.NotebookNode:
                 values[name] = value
         lines = []
         for line in defaults[0].source.splitlines():
-            name, sep, rest = line.partition(" = ")
+            target, sep, rest = line.partition(" = ")
+            name = target.partition(":")[0].strip()  # `name: type = value  # comment`
             if sep and name in values:
                 comment = rest.partition("  #")[2]
-                line = f"{name} = {values.pop(name)}" + (f"  #{comment}" if comment else "")
+                line = f"{target} = {values.pop(name)}" + (f"  #{comment}" if comment else "")
             lines.append(line)
         lines += [f"{name} = {value}" for name, value in values.items()]
         defaults[0].source = "\n".join(lines)
