@@ -1,16 +1,27 @@
-"""Every notebook runs end to end in smoke mode (papermill, the venv's python3 kernel).
+"""Every notebook runs end to end in smoke mode (papermill, the venv's python3 kernel), and the
+paper-figure notebooks' key numbers (their JSON records) hold what the pages claim to show.
 
 Why: the book is the artefact's face; a notebook that breaks when the package changes must fail
-``make test``, not the next ``make book``. Smoke mode keeps each run to seconds.
+``make test``, not the next ``make book``; and a page that runs but draws an empty curve, a
+table of the wrong shape or a number that contradicts another must fail too. Smoke mode keeps
+each run to seconds. The notebooks share one fresh sweep cache per test session.
 """
 
 from __future__ import annotations
 
 import importlib.util
+import json
+import math
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import nbformat
+import numpy as np
 import pytest
+
+from carrl.claims import VERDICTS
+from carrl.protocol import grid, swaps
 
 ROOT = Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("build_book", ROOT / "tools" / "build_book.py")
@@ -18,6 +29,174 @@ build_book = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(build_book)
 
 SOURCES = build_book.notebook_sources()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def fresh_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """One sweep cache for this module's notebook runs (the kernels inherit the environment)."""
+    folder = tmp_path_factory.mktemp("carrl-cache")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("CARRL_CACHE_DIR", str(folder))
+        yield folder
+
+
+def _finite_everywhere(value: Any, where: str = "numbers") -> None:
+    if isinstance(value, dict):
+        for key, item in value.items():
+            _finite_everywhere(item, f"{where}.{key}")
+    elif isinstance(value, list):
+        for i, item in enumerate(value):
+            _finite_everywhere(item, f"{where}[{i}]")
+    elif isinstance(value, float):
+        assert math.isfinite(value), where
+
+
+def _rows(numbers: dict, name: str, **match: Any) -> list[dict]:
+    return [row for row in numbers[name] if all(row[k] == v for k, v in match.items())]
+
+
+def _check_claims(claims: list[dict], expected: int) -> None:
+    assert len(claims) == expected
+    for claim in claims:
+        assert claim["verdict"] in VERDICTS
+        assert claim["paper"] and claim["ours"] and claim["rule"]
+
+
+def check_01(numbers: dict, claims: list[dict], out: Path) -> None:
+    bounds = {k: np.array(v) for k, v in numbers["lower_bounds"].items()}
+    assert set(bounds) == {"fast-lin", "crown", "ibp", "exact (MILP)"}
+    nominal = np.array(numbers["nominal_q"])
+    assert nominal.shape == (11,) and all(b.shape == (11,) for b in bounds.values())
+    exact = bounds["exact (MILP)"]
+    for method in ("fast-lin", "crown", "ibp"):
+        assert np.all(bounds[method] <= exact + 1e-4), method
+    for sampled in numbers["sampled_min"].values():
+        assert np.all(exact <= np.array(sampled) + 1e-4)
+        assert np.all(np.array(sampled) <= nominal + 1e-6)  # the observation itself is a sample
+    assert all(numbers["sound"].values()) and numbers["true_in_box"]
+    radius = np.array(numbers["radius"])
+    assert radius[4] == radius[5] > 0 and radius[10] == pytest.approx(math.sqrt(2) * radius[4])
+    assert np.count_nonzero(radius) == 3  # only the sensed position and the gap move
+    assert numbers["carrl_action"] == int(np.argmax(bounds["fast-lin"]))
+    assert numbers["nominal_action"] == int(np.argmax(nominal))
+
+
+def check_03(numbers: dict, claims: list[dict], out: Path) -> None:
+    g = grid("smoke")
+    assert numbers["mode"] == "smoke" and numbers["method"] == "fast-lin"
+    per_point = len(g.seeds) * g.episodes
+    assert numbers["episodes_per_point"] == per_point
+    assert numbers["episodes"] == per_point * len(g.eps) * (1 + len(g.fgst) + len(g.uniform))
+    assert 0 <= numbers["blocked_per_point"] <= per_point
+    curves = numbers["curves"]  # none, fgst, uniform and the two magnitude-0 copies
+    assert len(curves) == len(g.eps) * (3 + len(g.fgst) + len(g.uniform))
+    for row in curves:
+        assert row["n"] == per_point
+        assert 0 <= row["collided_lo"] <= row["collided_mean"] <= row["collided_hi"] <= 1
+        assert -0.25 <= row["reward_lo"] <= row["reward_mean"] <= row["reward_hi"] <= 1
+    for eps in g.eps:  # the magnitude-0 curves are the unperturbed episodes
+        (none,) = _rows(numbers, "curves", perturbation="none", eps=eps)
+        for kind in ("fgst", "uniform"):
+            (zero,) = _rows(numbers, "curves", perturbation=kind, magnitude=0.0, eps=eps)
+            assert zero["collided_mean"] == none["collided_mean"]
+    assert len(numbers["curves_without_blocked"]) == len(curves)
+    named = len(g.named_fgst) + len(g.named_uniform)
+    _check_claims(claims, 2 + 2 * named + 2 + 1 + 3)
+    assert len(numbers["claims_without_blocked"]) == len(claims)
+    assert len(numbers["key_numbers"]) == 2 * (1 + named)  # all and without blocked
+    # CROWN (ours) beside Fast-Lin: at eps = 0 both are the nominal DQN, episode by episode.
+    crown = numbers["crown_vs_fastlin"]
+    assert len(crown) == len(g.eps) * (1 + named)
+    assert numbers["crown_nominal_identical"] is True
+    for row in crown:
+        if row["eps"] == 0:
+            assert row["diff_mean"] == row["changed_mean"] == 0
+            assert row["collided_crown_mean"] == row["collided_fastlin_mean"]
+        (fastlin,) = _rows(numbers, "curves", perturbation=row["perturbation"],
+                           magnitude=row["magnitude"], eps=row["eps"])
+        assert row["collided_fastlin_mean"] == fastlin["collided_mean"]
+    # PGD (ours) is at least as harmful to the nominal DQN as FGST at the same magnitude.
+    for magnitude in g.named_fgst:
+        (fgst,) = _rows(numbers, "attacks", attack="fgst", **{"eps_adv (m)": magnitude})
+        (pgd,) = _rows(numbers, "attacks", attack="pgd", **{"eps_adv (m)": magnitude})
+        assert pgd["collisions % (ε=0)"] >= fgst["collisions % (ε=0)"]
+        assert pgd["reward (ε=0)"] <= fgst["reward (ε=0)"]
+    # The sensor-model comparison: the default's rows are the Fig. 3 sweep's.
+    sensors = numbers["sensor_models"]
+    assert {row["sensor model"] for row in sensors} == {
+        "sensed-position (default)", "position-only", "independent-gap"}
+    assert len(sensors) == 3 * 2 * len(g.comparison_eps)
+    for row in sensors:
+        if row["sensor model"].startswith("sensed-position"):
+            kind, magnitude = row["perturbation"].split()[0], g.strongest[
+                row["perturbation"].split()[0]]
+            (fig3,) = _rows(numbers, "curves", perturbation=kind, magnitude=magnitude,
+                            eps=row["ε (m)"])
+            assert row["collisions %"] == pytest.approx(100 * fig3["collided_mean"])
+    assert numbers["paper_column"].startswith("paper (for another setting")  # smoke != paper
+    assert (out / "figures" / "03_fig3_robustness_vs_eps.png").is_file()
+    assert (out / "figures" / "03_pgd_robustness_vs_eps.png").is_file()
+
+
+def check_04(numbers: dict, claims: list[dict], out: Path) -> None:
+    g = grid("smoke")
+    best = numbers["best_eps"]
+    assert len(best) == 2 + len(g.fgst) + len(g.uniform)  # magnitude 0 of each kind added
+    for row in best:
+        assert row["best_eps"] in g.eps and row["best_eps_lo"] <= row["best_eps_hi"]
+        assert row["best_eps_lo"] in g.eps and row["best_eps_hi"] in g.eps
+        assert row["n"] == len(g.seeds) * g.episodes
+    zero = [row["best_reward"] for row in best if row["magnitude"] == 0]
+    assert len(zero) == 2 and zero[0] == zero[1]  # both kinds' magnitude 0: the same episodes
+    correlation = {row["perturbation"]: row for row in numbers["correlation"]}
+    assert set(correlation) == {"fgst", "uniform"}
+    for row in correlation.values():
+        assert -1 <= row["r_lo"] <= row["r"] <= row["r_hi"] <= 1
+        assert row["magnitudes"] >= 2
+    _check_claims(claims, 2)
+    assert f"{correlation['fgst']['r']:.2f}" in claims[0]["ours"]
+    assert f"{correlation['uniform']['r']:.2f}" in claims[1]["ours"]
+    assert len(numbers["best_eps_without_blocked"]) == len(best)
+
+
+def check_05(numbers: dict, claims: list[dict], out: Path) -> None:
+    protocol = swaps("smoke")
+    n_family = len(protocol.offsets) * len(protocol.speeds)
+    n5 = n_family * protocol.noise_seeds
+    assert numbers["fig5_family_episodes"] == n5
+    assert sum(numbers["fig5_family_joint"].values()) == n5
+    rates = {row["policy"]: row for row in numbers["fig5_family_rates"]}
+    assert len(rates) == 2 and all(row["n"] == n5 for row in rates.values())
+    canonical5 = {row["run"]: row for row in numbers["fig5_canonical"]}
+    assert len(canonical5) == 3
+    clean = numbers["nominal_clean"]
+    assert canonical5["DQN, no noise"]["steps"] == clean["steps"]
+    fig6 = numbers["fig6_canonical"]
+    eps6 = numbers["scenario"]["eps_fig6"]
+    assert [row["ε (m)"] for row in fig6] == eps6 and len(eps6) == 6
+    # eps = 0 is the nominal DQN: the same episode as the DQN without noise.
+    assert fig6[0]["steps"] == clean["steps"] and fig6[0]["outcome"] == clean["outcome"]
+    assert fig6[0]["closest surface gap (m)"] == pytest.approx(clean["closest_gap"], abs=1e-12)
+    for row in fig6:
+        assert math.isfinite(row["closest surface gap (m)"]) and row["steps"] > 0
+        assert (row["time to goal (s)"] is None) == (row["outcome"] != "goal")
+    # The direction of Fig. 6 on the canonical swap (the same scenario in every mode).
+    assert fig6[4]["closest surface gap (m)"] > fig6[0]["closest surface gap (m)"]
+    family6 = numbers["fig6_family"]
+    assert [row["eps"] for row in family6] == eps6
+    assert all(row["n"] == n_family == numbers["fig6_family_cases"] for row in family6)
+    _check_claims(claims, 4)
+    assert len(numbers["recordings"]) == 2 + len(eps6)
+    for name in numbers["recordings"]:
+        assert (out / "recordings" / name).stat().st_size > 1000
+
+
+RECORD_CHECKS: dict[str, Callable[[dict, list[dict], Path], None]] = {
+    "01_certified_bounds": check_01,
+    "03_robustness_vs_eps": check_03,
+    "04_best_eps_correlation": check_04,
+    "05_trajectories": check_05,
+}
 
 
 def test_every_notebook_is_found() -> None:
@@ -47,6 +226,16 @@ def test_notebook_runs_in_smoke_mode(source: Path, tmp_path: Path) -> None:
     ]
     assert images, f"{source.name} displayed no figure"
     assert list((tmp_path / "figures").glob("*.png")), f"{source.name} saved no PNG"
+    check = RECORD_CHECKS.get(source.stem)
+    if check is not None:
+        record = json.loads((tmp_path / "records" / f"{source.stem}.json").read_text())
+        assert record["name"] == source.stem
+        _finite_everywhere(record["numbers"])
+        check(record["numbers"], record["claims"], tmp_path)
+
+
+def test_every_paper_figure_notebook_has_record_checks() -> None:
+    assert set(RECORD_CHECKS) <= {path.stem for path in SOURCES}
 
 
 def test_present_folds_the_injected_parameters_and_hides_code() -> None:
