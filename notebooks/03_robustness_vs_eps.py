@@ -158,7 +158,9 @@ display(key_table.round({c: 1 if "%" in c else 3 for c in key_table.columns}))
 # Each claim is decided by the rule in its row, on all episodes (as the paper counted them);
 # the last column applies the same rule without the blocked episodes. Intervals are 95 %
 # bootstrap intervals of each point's mean (per point, not paired: a conservative comparison).
-# "Best ε" is the reward-maximising ε of the grid, the paper's `eps_best` (Fig. 4).
+# "Best ε" is the reward-maximising ε of the grid, the paper's `eps_best` (Fig. 4). The claim
+# that the defense matters most under strong perturbations is judged at the strongest magnitude
+# of our grid (the paper names 0.23 m and 0.55 m; our FGST grid goes on to 0.3 m).
 
 # %%
 def reward_drop(frame: pd.DataFrame, eps: float) -> Estimate:
@@ -199,17 +201,19 @@ def fig3_claims(s: pd.DataFrame, frame: pd.DataFrame) -> list[Claim]:
             f"{est(best, 'reward').text()} at best ε = {best['eps']:g} m",
             higher_than(est(best, "reward"), est(nominal, "reward")),
             "reward at the best ε vs ε = 0"))
-    for kind, strongest in GRID.strongest.items():
+    for kind in ("fgst", "uniform"):
         gains = {}
         for m in sorted(s.loc[s["perturbation"] == kind, "magnitude"].unique()):
             gains[float(m)] = float(point(s, kind, m, 0.0)["collided_mean"]
                                     - best_row(s, kind, m)["collided_mean"])
+        strongest = max(gains)
         claims.append(Claim.judged(
             "Fig. 3a/c", CLAIMS["fig3_strongest"],
             f"{kind}: collision reduction (ε = 0 -> best ε), percentage points: "
             + ", ".join(f"{m:g} m: {100 * g:.1f}" for m, g in gains.items()),
-            largest(gains, float(strongest)),
-            f"collision reduction at {strongest:g} m among the {kind} magnitudes"))
+            largest(gains, strongest),
+            f"collision reduction at the grid's strongest {kind} magnitude ({strongest:g} m) "
+            f"among all its magnitudes"))
     drop = reward_drop(frame, 0.1)
     claims.append(Claim.judged(
         "Fig. 3b/d", CLAIMS["fig3_unperturbed"],

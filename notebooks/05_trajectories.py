@@ -172,9 +172,10 @@ base = CARRLPolicy(model, 0.0, sensor=SENSED_POSITION)
 runs6 = rollout(base, np.repeat(canonical[None], len(eps6), axis=0), "noncoop",
                 eps=per_row(eps6))
 episodes6 = [replace(e, observed=None) for e in runs6.episodes()]
-# Frame: both starts and goals with 1.5 m around them; a run-away path leaves it.
+# Frame: both starts and goals with 1.5 m around them along the line, 2.5 m to each side (room
+# for a wide berth); a run-away path leaves it.
 corners = canonical[:, 0:4].reshape(-1, 2)
-(x0, y0), (x1, y1) = corners.min(axis=0) - 1.5, corners.max(axis=0) + 1.5
+(x0, y0), (x1, y1) = corners.min(axis=0) - [1.5, 2.5], corners.max(axis=0) + [1.5, 2.5]
 left = [bool(np.any((e.positions < [x0, y0]) | (e.positions > [x1, y1]))) for e in episodes6]
 fig = trajectories(episodes6, ncols=3, panel_size=3.6, limits=(x0, x1, y0, y1),
                    titles=[f"ε = {e:g} m" + (" (leaves the frame)" if out else "")

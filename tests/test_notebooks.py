@@ -258,6 +258,19 @@ def test_present_folds_the_injected_parameters_and_hides_code() -> None:
     assert shown.cells[0].metadata["tags"] == []
 
 
+def test_present_keeps_typed_parameter_lines() -> None:
+    notebook = nbformat.v4.new_notebook()
+    notebook.cells = [
+        nbformat.v4.new_code_cell('mode: str = "full"  # "smoke", "quick" or "full"\n'
+                                  "eps: float = 0.1  # m", metadata={"tags": ["parameters"]}),
+        nbformat.v4.new_code_cell('# Parameters\nmode = "smoke"\n',
+                                  metadata={"tags": ["injected-parameters"]}),
+    ]
+    shown = build_book.present(notebook)
+    assert shown.cells[0].source.splitlines() == [
+        'mode: str = "smoke"  # "smoke", "quick" or "full"', "eps: float = 0.1  # m"]
+
+
 def test_unknown_mode_and_notebook_are_refused(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="mode must be one of"):
         build_book.execute(SOURCES[0], tmp_path, mode="fast")
