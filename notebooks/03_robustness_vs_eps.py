@@ -44,6 +44,8 @@ n_jobs: int = 2  # joblib workers for the sweeps (1: in this process)
 
 # %%
 # %matplotlib inline
+import math
+
 import numpy as np
 import pandas as pd
 import torch
@@ -277,17 +279,21 @@ crown_table = pd.DataFrame({
 display(crown_table.pivot_table(index="ε (m)", columns=["perturbation", "magnitude (m)"],
                                 values="CROWN - Fast-Lin (pp)").round(1))
 separated = crown_summary[(crown_summary["diff_lo"] > 0) | (crown_summary["diff_hi"] < 0)]
+by_chance = math.ceil(0.05 * len(crown_summary))  # 95 % intervals: 1 in 20 excludes 0 by chance
 nominal_same = bool((paired.loc[paired["eps"] == 0, "diff"] == 0).all())
 display(Markdown(
     f"Over {len(crown_summary)} points, the largest difference in collisions is "
     f"**{100 * crown_summary['diff_mean'].abs().max():.1f} percentage points**; "
-    f"**{len(separated)}** points have a paired interval that excludes 0; "
-    f"{100 * paired['changed'].mean():.1f} % of the episodes end differently overall "
-    f"(at ε = 0 both are the nominal DQN: identical episodes: {nominal_same}). "
-    + ("CROWN does not change the collision curves beyond noise." if len(separated) == 0 else
-       "CROWN changes the collision curve at the points listed below.")))
+    f"**{len(separated)}** points have a paired interval that excludes 0 (listed below; about "
+    f"{by_chance} would by chance alone); {100 * paired['changed'].mean():.1f} % of the "
+    f"episodes end differently overall (at ε = 0 both are the nominal DQN: identical episodes: "
+    f"{nominal_same}). "
+    + ("CROWN does not change the collision curves beyond what chance gives."
+       if len(separated) <= by_chance else
+       "CROWN changes the collision curves at more points than chance would.")))
 if len(separated):
-    display(crown_table.loc[separated.index].round(1))
+    display(crown_table.loc[separated.index].round(
+        {c: 1 for c in crown_table.select_dtypes("number").columns if "%" in c or "pp" in c}))
 
 # %% [markdown]
 # ## Beyond the paper: PGD (Fast-Lin)
