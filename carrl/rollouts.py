@@ -120,10 +120,15 @@ def rollout(
     policy's radius per episode (``(N,)`` or ``(N, k)`` sensor errors; default the policy's own),
     so one batch can play the same case at several ``eps`` (Fig. 6).
     """
+    carrl = as_policy(policy)
+    if eps is not None and carrl.sensor is not None and np.ndim(eps) == 1:
+        # One value per episode as a column: the runner hands the policy the running rows'
+        # values, and a 1-D array of k values (k running rows) would read as per component.
+        eps = np.asarray(eps, dtype=np.float64)[:, None]
     cases = validate_cases(cases)
     env = BatchedCollisionAvoidance(cases, opponents, time_ratio=time_ratio,
                                     orca_time_horizon=orca_time_horizon)
-    result = run_episodes(env, as_policy(policy), perturbation, keys=keys, eps=eps,
+    result = run_episodes(env, carrl, perturbation, keys=keys, eps=eps,
                           default_action=len(ACTIONS) // 2, record=True,
                           record_info=("positions",))
     rec = result.record
