@@ -86,11 +86,6 @@ paper_column = paper_label({"model": model_name, "sigma_fig5": sigma, "eps_fig5"
                             "eps_fig6": tuple(eps_fig6), "radius": radius})
 
 
-def per_row(eps: np.ndarray) -> np.ndarray:
-    """One (eps_par, eps_orth) row per episode: unambiguous for any number of episodes."""
-    return np.repeat(np.asarray(eps, dtype=float)[:, None], SENSED_POSITION.k, axis=1)
-
-
 canonical = SWAPS.canonical(radius)
 display(pd.DataFrame(canonical, index=["RL agent", "other agent"],
                      columns=["start x (m)", "start y (m)", "goal x (m)", "goal y (m)",
@@ -169,8 +164,7 @@ display(Markdown(
 
 # %%
 base = CARRLPolicy(model, 0.0, sensor=SENSED_POSITION)
-runs6 = rollout(base, np.repeat(canonical[None], len(eps6), axis=0), "noncoop",
-                eps=per_row(eps6))
+runs6 = rollout(base, np.repeat(canonical[None], len(eps6), axis=0), "noncoop", eps=eps6)
 episodes6 = [replace(e, observed=None) for e in runs6.episodes()]
 # Frame: both starts and goals with 1.5 m around them along the line, 2.5 m to each side (room
 # for a wide berth); a run-away path leaves it.
@@ -204,7 +198,7 @@ display(canonical6.round(3))
 # %%
 cases6 = np.repeat(family, len(eps6), axis=0)
 e6 = np.tile(eps6, n_family)
-family6 = rollout(base, cases6, "noncoop", eps=per_row(e6))
+family6 = rollout(base, cases6, "noncoop", eps=e6)
 rows6 = pd.DataFrame({"perturbation": "none", "magnitude": 0.0, "eps": e6,
                       "closest_gap": family6.closest_gap(),
                       "reached_goal": family6.reached_goal.astype(float),
