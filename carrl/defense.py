@@ -105,6 +105,8 @@ class CARRLPolicy:
         e = self.eps if eps is None else eps
         if self.sensor is not None:
             return self.sensor.radius(obs, e, self.p)
+        if np.ndim(e) == 2 and np.shape(e)[1] == 1:  # one radius per row, on every input
+            e = np.broadcast_to(e, np.shape(obs))
         return np.broadcast_to(Ball(obs, e, self.p).eps, np.shape(obs)).copy()
 
     def q_values(self, obs: Any) -> np.ndarray:

@@ -129,6 +129,10 @@ def _run(env: BatchEnv, policy: CARRLPolicy, perturbation: Perturbation | None, 
     n = int(env.n)
     keys = np.stack([np.zeros(n, int), np.arange(n)], axis=1) if keys is None else keys
     eps_rows = None if eps is None else np.asarray(eps)
+    if eps_rows is not None and eps_rows.ndim == 1:
+        if len(eps_rows) != n:
+            raise ValueError(f"eps per row must have {n} entries, got {len(eps_rows)}")
+        eps_rows = eps_rows[:, None]  # one radius per row: a column, never read per component
     reward = np.zeros(n)
     steps = np.zeros(n, dtype=np.int64)
     n_cert = np.zeros(n, dtype=np.int64)

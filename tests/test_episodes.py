@@ -85,3 +85,20 @@ def test_per_row_eps_and_keys() -> None:
     np.testing.assert_array_equal(mixed.steps[:6], alone.steps)
     np.testing.assert_array_equal(mixed.reward[:6], alone.reward)
     assert (mixed.certified_rate[6:] < 1).any()
+
+
+def test_one_radius_per_row_is_never_read_per_component() -> None:
+    """With exactly as many rows as error components (2 here), a 1-D per-row eps is still one
+    radius per row: row 0 (eps 0) plays the nominal episode, row 1 the robust one."""
+    net = random_net(5, n=11, hidden=16, actions=11)
+    cases = paper_cases(4, 2)
+    policy = CARRLPolicy(net, 0.0, sensor=SENSED_POSITION)
+    per_row = run_episodes(BatchedCollisionAvoidance(cases, "noncoop"), policy,
+                           eps=np.array([0.0, 0.4]), record=True)
+    nominal = run_episodes(BatchedCollisionAvoidance(cases[:1], "noncoop"), policy)
+    robust = run_episodes(BatchedCollisionAvoidance(cases[1:], "noncoop"),
+                          CARRLPolicy(net, 0.4, sensor=SENSED_POSITION))
+    assert per_row.steps.tolist() == [nominal.steps[0], robust.steps[0]]
+    assert per_row.certified_rate[0] == 1.0
+    with pytest.raises(ValueError, match="entries"):
+        run_episodes(BatchedCollisionAvoidance(cases, "noncoop"), policy, eps=np.zeros(3))
