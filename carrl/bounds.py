@@ -1,660 +1,595 @@
-"""Certified bounds on Q-values over an L_p ball around an observation.
+"""Certified bounds on every Q-value over an L_p ball: IBP, Fast-Lin (the paper's) and CROWN.
 
-``q_bounds`` bounds every Q-value of a ReLU network over the ball
-``{s : ||(s - obs) / eps||_p <= 1}`` (only the dimensions with ``eps > 0`` move) with interval
-bound propagation ("ibp"), Fast-Lin ("fast-lin": one slope ``u / (u - l)`` for both ReLU lines, as
-in the paper) or CROWN ("crown": same upper line, adaptive lower slope). Fast-Lin and CROWN get
-their intermediate bounds from the same linear back-substitution and finish with the closed form of
-paper eq. 9, ``-||eps o A||_q + A obs + ...`` with ``1/p + 1/q = 1``. All actions and all batch
-entries are bounded together: the only Python loops run over layers.
+Every technique has one shape, ``bounds = technique(net, ball)`` with ``ball = Ball(center, eps,
+p)`` (``carrl.ball``): ``ibp``, ``fast_lin`` and ``crown`` return ``QBounds(lower, upper)``, with
+``lower <= Q(s, a) <= upper`` for every ``s`` in the ball and every action ``a``. ``q_bounds(net,
+obs, eps, p, method)`` builds the ball and dispatches by name (``BOUND_METHODS``).
 
-The arithmetic is written once over arrays that support the operators both numpy and torch share
-(``@``, ``*``, ``abs``, in-place ``+=``...), plus four spelled-out operations (``_Ops``). Small
-batches run it on numpy views of the weights, where an operation costs about a microsecond instead
-of torch's several (the CARRL policy bounds one observation per step); large batches run it in
-torch, whose matrix products fold the batch into one GEMM.
+In the paper's symbols (Sec. 3, after Weng et al. 2018): an ``m``-layer network computes
+``z^(k) = W^(k) a^(k-1) + b^(k)`` with ``a^(0) = s`` and ``a^(k) = relu(z^(k))``; ``Q = z^(m)``.
+Layer by layer, the pre-activation bounds ``l^(k) <= z^(k) <= u^(k)`` give each ReLU two lines
+(eq. 7): ``alpha z <= relu(z) <= D (z - l)`` with ``D = u / (u - l)`` on an undecided neuron
+(``l < 0 < u``), 1 on an active one and 0 on an inactive one. Fast-Lin takes ``alpha = D`` (the
+paper's relaxation); CROWN (Zhang et al. 2018, an extension of ours beyond the paper) takes
+``alpha = 1`` if ``u > -l`` else 0. Back-substitution from a layer down to the input gives
+``A^(k-1) = A^(k) W^(k) D^(k-1)``, the intercepts
+``A^(k) (b^(k) - H^(k))`` (``H`` = ``l`` where the upper line was used) and the closed form of
+eq. 9 over the ball, ``Q_L = -||eps o A^(0)||_q + A^(0) s_adv + b^(m) + sum_k A^(k)(b^(k) -
+H^(k))`` with ``1/p + 1/q = 1``. Upper bounds are the lower bounds of the negated rows. IBP
+(interval bound propagation) is exact on the first layer and boxes every later one.
 
-``exact_q_lower`` computes the true minimum of each Q-value over the ball (p in {1, inf}) by a big-M
-mixed-integer program (scipy's HiGHS ``milp``): the ground truth the relaxations are measured
-against, for small networks only.
+All actions and all balls of a batch are bounded in one pass; the only Python loops run over
+layers. The arithmetic is numpy on a snapshot of the weights (``prepare``): at batch 1 (the CARRL
+policy bounds one observation per step) a numpy operation costs about a microsecond where a
+torch one costs several, and at large batches numpy's products were as fast as torch's here. The
+snapshot of a module is cached and checked against its parameters on every call, so a network
+trained further or ``load_state_dict``-ed is never bounded with its old weights.
 """
 
 from __future__ import annotations
 
 import math
-import threading
+import weakref
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
 
-from carrl.networks import linear_relu_layers
+from carrl.ball import Ball
+from carrl.networks import linear_modules, q_network
 
-__all__ = ["QBounds", "PreparedNet", "prepare", "q_bounds", "exact_q_lower", "METHODS"]
+__all__ = [
+    "BOUND_METHODS",
+    "METHODS",
+    "PreparedNet",
+    "QBounds",
+    "crown",
+    "fast_lin",
+    "ibp",
+    "layer_bounds",
+    "prepare",
+    "q_bounds",
+]
 
-METHODS = ("ibp", "fast-lin", "crown")
-_DUAL = {1.0: math.inf, 2.0: 2.0, math.inf: 1.0}  # p -> q with 1/p + 1/q = 1
 _NUMPY_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
-# Batches up to this size run on numpy (per-operation overhead dominates), larger ones on torch.
-_NUMPY_MAX_BATCH = 32
-# Batches at least this large drop the input columns with eps = 0 before back-substitution (they
-# add nothing to the dual norm); for small batches the indexing costs more than it saves.
-_DROP_EXACT_INPUTS_MIN_BATCH = 16
-
-Array = Any  # torch.Tensor or np.ndarray, one kind per call
+# From this batch size on, memory traffic outweighs numpy's per-operation cost (about a
+# microsecond): exact inputs are dropped and narrow products reassociated (see _substitute).
+_LARGE_BATCH = 16
+# Large batches are bounded in chunks whose back-substitution arrays (at most 2 n_k n_{k-1} numbers
+# per ball) stay within this many bytes. glibc hands freed multi-megabyte blocks back to the OS
+# and fresh ones cost page faults: at 1024 balls of the paper's network CROWN took 1,700 faults
+# and 11.8 ms per call in one pass, none and 8.2 ms in two passes of 512 (CPU time, one thread).
+_CHUNK_BYTES = 1 << 24
 
 
 @dataclass(frozen=True)
 class QBounds:
     """Certified bounds: ``lower <= Q(s, a) <= upper`` for every ``s`` in the ball.
 
-    Both are ``(B, n_actions)`` tensors (``B = 1`` for a 1-D observation).
+    Both are ``(B, n_actions)`` tensors, ``B = ball.batch`` (1 for a 1-D observation).
     """
 
     lower: torch.Tensor
     upper: torch.Tensor
 
 
-@dataclass(frozen=True, eq=False)
-class _Ops:
-    """The operations whose spelling differs between numpy and torch."""
-
-    clamp_min: Callable[[Array, float], Array]
-    clamp_max: Callable[[Array, float], Array]
-    amax: Callable[[Array], Array]  # over the last dimension
-    cast: Callable[[Array, Array], Array]  # bool array -> dtype of the second argument
-    cat: Callable[[list[Array]], Array]  # along the last dimension
-    addcmul: Callable[[Array, Array, Array], Array]  # acc += a * b in place, returns acc
-    # a * b, a @ b and min(x, v) for the large (B, rows, width) arrays; torch writes them into
-    # per-thread scratch buffers reused across calls (key: the step), numpy allocates
-    mul_into: Callable[[Array, Array, tuple], Array]
-    matmul_into: Callable[[Array, Array, tuple], Array]
-    clamp_max_into: Callable[[Array, float, tuple], Array]
-
-
-_SCRATCH = threading.local()
-
-
-def _scratch(key: tuple, shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
-    """A buffer reused by the same step of later calls in this thread.
-
-    Fresh multi-megabyte tensors cost page faults on every call (the allocator returns them to
-    the OS); reusing them made CROWN at batch 1024 about 1.4x faster here. One buffer per step,
-    replaced when the shape changes, so memory stays bounded. Results never alias a buffer.
-    """
-    buffers = getattr(_SCRATCH, "buffers", None)
-    if buffers is None:
-        buffers = _SCRATCH.buffers = {}
-    buf = buffers.get(key)
-    if buf is None or buf.shape != shape or buf.dtype != dtype:
-        buf = buffers[key] = torch.empty(shape, dtype=dtype)
-    return buf
-
-
-def _torch_mul_into(a: torch.Tensor, b: torch.Tensor, key: tuple) -> torch.Tensor:
-    shape = tuple(torch.broadcast_shapes(a.shape, b.shape))
-    return torch.mul(a, b, out=_scratch(key, shape, a.dtype))
-
-
-def _torch_matmul_into(a: torch.Tensor, b: torch.Tensor, key: tuple) -> torch.Tensor:
-    shape = (*torch.broadcast_shapes(a.shape[:-2], b.shape[:-2]), a.shape[-2], b.shape[-1])
-    return torch.matmul(a, b, out=_scratch(key, shape, a.dtype))
-
-
-def _torch_clamp_max_into(x: torch.Tensor, value: float, key: tuple) -> torch.Tensor:
-    return torch.clamp(x, max=value, out=_scratch(key, tuple(x.shape), x.dtype))
-
-
-_TORCH_OPS = _Ops(
-    clamp_min=lambda x, v: x.clamp(min=v),
-    clamp_max=lambda x, v: x.clamp(max=v),
-    amax=lambda x: x.amax(-1),
-    cast=lambda x, like: x.to(like.dtype),
-    cat=lambda xs: torch.cat(xs, -1),
-    addcmul=lambda acc, a, b: acc.addcmul_(a, b),
-    mul_into=_torch_mul_into,
-    matmul_into=_torch_matmul_into,
-    clamp_max_into=_torch_clamp_max_into,
-)
-_NUMPY_OPS = _Ops(
-    clamp_min=np.maximum,
-    clamp_max=np.minimum,
-    amax=lambda x: x.max(-1),
-    cast=lambda x, like: x.astype(like.dtype),
-    cat=lambda xs: np.concatenate(xs, -1),
-    addcmul=lambda acc, a, b: np.add(acc, a * b, out=acc),
-    mul_into=lambda a, b, key: a * b,
-    matmul_into=lambda a, b, key: a @ b,
-    clamp_max_into=lambda x, value, key: np.minimum(x, value),
-)
-
-
-@dataclass(frozen=True, eq=False)
-class _Spec:
-    """Rows ``[W; -W]`` of one layer: their lower bounds are the layer's lower and -upper bounds."""
-
-    rows: Array  # (2 n_out, n_in)
-    bias: Array  # (2 n_out,)
-    pos: Array  # rows clamped at >= 0
-    neg: Array  # rows clamped at <= 0
-    pos_t: Array  # pos.T, contiguous
-    neg_t: Array  # neg.T, contiguous
-
-
-@dataclass(frozen=True, eq=False)
-class _Params:
-    """All weight-derived arrays of one backend (numpy ones are views of the torch ones)."""
-
-    ops: _Ops
-    weights: tuple[Array, ...]  # W_i, (n_{i+1}, n_i)
-    biases: tuple[Array, ...]  # b_i, (n_{i+1},)
-    weights_t: tuple[Array, ...]  # W_i.T, contiguous
-    abs_weights_t: tuple[Array, ...]  # |W_i|.T, contiguous (IBP radii, L_inf first layer)
-    specs: tuple[_Spec | None, ...]  # per layer; None for the first layer
-    tiny: float  # smallest positive normal number of the dtype
-
-
+# --------------------------------------------------------------------------------- the network
 @dataclass(frozen=True, eq=False)
 class PreparedNet:
-    """A snapshot of a Linear/ReLU network's weights in the shapes bound propagation needs.
+    """A read-only snapshot of a Linear/ReLU network's weights in the arrays the bounds use.
 
-    Build it once with ``prepare(net)`` and hand it to ``q_bounds`` in hot loops (the CARRL policy
-    decides every step). It copies the weights: re-prepare after the network is trained further.
+    Indexed as in the paper: ``W[k]``, ``b[k]`` are ``W^(k)``, ``b^(k)`` for ``k = 1..m``
+    (``W[0]`` and ``b[0]`` are ``None``). ``prepare(module)`` caches one per module and re-makes
+    it when the module's parameters change; a ``PreparedNet`` handed around by itself stays what
+    it was when made.
     """
 
-    torch_params: _Params
-    numpy_params: _Params
+    W: tuple[np.ndarray | None, ...]
+    b: tuple[np.ndarray | None, ...]
+    abs_W: tuple[np.ndarray | None, ...]  # |W^(k)|: IBP's radii
+    W_both: tuple[np.ndarray | None, ...]  # [W^(k); -W^(k)]: CROWN bounds both ways as lower bounds
+    b_both: tuple[np.ndarray | None, ...]  # [b^(k); -b^(k)]
+    chunk: int  # balls per pass (see _CHUNK_BYTES)
 
     @property
-    def weights(self) -> tuple[torch.Tensor, ...]:
-        return self.torch_params.weights
-
-    @property
-    def biases(self) -> tuple[torch.Tensor, ...]:
-        return self.torch_params.biases
+    def depth(self) -> int:
+        """``m``, the number of Linear layers."""
+        return len(self.W) - 1
 
     @property
     def n_inputs(self) -> int:
-        return self.weights[0].shape[1]
+        return int(self.W[1].shape[1])
 
     @property
     def n_outputs(self) -> int:
-        return self.weights[-1].shape[0]
+        return int(self.W[-1].shape[0])
 
     @property
     def dtype(self) -> torch.dtype:
-        return self.weights[0].dtype
+        return torch.float64 if self.W[1].dtype == np.float64 else torch.float32
+
+    @property
+    def weights(self) -> tuple[np.ndarray, ...]:
+        """``(W^(1), ..., W^(m))``, each ``(n_k, n_{k-1})``."""
+        return self.W[1:]
+
+    @property
+    def biases(self) -> tuple[np.ndarray, ...]:
+        """``(b^(1), ..., b^(m))``."""
+        return self.b[1:]
+
+
+def _frozen(array: np.ndarray) -> np.ndarray:
+    array = np.ascontiguousarray(array)
+    array.flags.writeable = False
+    return array
+
+
+def _from_arrays(weights: list[np.ndarray], biases: list[np.ndarray]) -> PreparedNet:
+    return PreparedNet(
+        W=(None, *(_frozen(w) for w in weights)),
+        b=(None, *(_frozen(b) for b in biases)),
+        abs_W=(None, *(_frozen(np.abs(w)) for w in weights)),
+        W_both=(None, *(_frozen(np.concatenate([w, -w])) for w in weights)),
+        b_both=(None, *(_frozen(np.concatenate([b, -b])) for b in biases)),
+        chunk=max(_LARGE_BATCH, _CHUNK_BYTES // max(2 * w.size * w.itemsize for w in weights)),
+    )
+
+
+def _snapshot(seq: nn.Sequential, dtype: torch.dtype | None) -> PreparedNet:
+    """Copy the weights out of ``seq`` as ``dtype``; ``ValueError`` naming a non-finite layer."""
+    linears = linear_modules(seq)
+    if dtype is None:
+        dtype = linears[0][1].weight.dtype
+    if dtype not in _NUMPY_DTYPES:
+        raise TypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+    weights, biases = [], []
+    for index, module in linears:
+        bias = module.bias if module.bias is not None else torch.zeros(module.out_features)
+        for name, tensor in (("weight", module.weight), ("bias", bias)):
+            array = tensor.detach().to(device="cpu", dtype=dtype).numpy().copy()
+            if not np.isfinite(array).all():
+                raise ValueError(
+                    f"layer {index} ({module}) has a {name} with NaN or inf entries"
+                    + (f" (in {dtype})" if dtype != tensor.dtype else "")
+                    + ": a bound through it would be NaN"
+                )
+            (weights if name == "weight" else biases).append(array)
+    return _from_arrays(weights, biases)
+
+
+def _state(seq: nn.Sequential) -> tuple[tuple[Any, ...], tuple[Any, ...]]:
+    """What a snapshot of ``seq`` depends on, and the objects whose ids that key holds.
+
+    The modules, and for each Linear its weight and bias tensors with their ``_version`` (bumped
+    by every in-place write: optimizer steps, ``load_state_dict``) and data pointer (changed by
+    ``.to()``, ``.double()``, ``param.data = ...``). The objects are kept alive with the entry,
+    so an id in the key cannot be reused by a new object. Writes through ``param.data`` bypass
+    the version counter (as they bypass autograd): call ``prepare`` on a fresh module after them.
+    """
+    key: list[Any] = []
+    keep: list[Any] = []
+    for module in seq:
+        key.append(id(module))
+        keep.append(module)
+        if isinstance(module, nn.Linear):
+            for tensor in (module.weight, module.bias):
+                if tensor is None:
+                    key.append(None)
+                else:
+                    key += (id(tensor), tensor._version, tensor.data_ptr())
+                    keep.append(tensor)
+    return tuple(key), tuple(keep)
+
+
+@dataclass(eq=False)
+class _Entry:
+    key: tuple[Any, ...]
+    keep: tuple[Any, ...]
+    by_dtype: dict[torch.dtype | None, PreparedNet] = field(default_factory=dict)
+
+
+_PREPARED: weakref.WeakKeyDictionary[nn.Module, _Entry] = weakref.WeakKeyDictionary()
 
 
 def prepare(net: Any, dtype: torch.dtype | None = None) -> PreparedNet:
-    """Extract and precompute the network's ``(W, b)`` list once (``q_bounds`` accepts the result).
+    """The network's ``(W, b)`` arrays, made once per module and weight state.
 
-    ``net`` is anything ``carrl.networks.q_network`` accepts, or a ``PreparedNet`` (returned as is
+    ``net``: anything ``carrl.networks.q_network`` accepts, or a ``PreparedNet`` (returned as is
     when the dtype matches). ``dtype`` (``torch.float32`` or ``torch.float64``) defaults to the
-    network's parameter dtype; the bounds are computed in it.
+    network's parameter dtype; the bounds are computed in it. The snapshot is cached per module
+    and re-made when a parameter was replaced, converted or written in place since. Raises
+    ``ValueError`` naming the layer if a weight or bias is NaN or infinite.
     """
     if isinstance(net, PreparedNet):
         if dtype is None or dtype == net.dtype:
             return net
-        layers = list(zip(net.weights, net.biases, strict=True))
-    else:
-        layers = linear_relu_layers(net)
-    if dtype is None:
-        dtype = layers[0][0].dtype
-    if dtype not in _NUMPY_DTYPES:
-        raise TypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
-    weights = [w.detach().to(device="cpu", dtype=dtype).clone().contiguous() for w, _ in layers]
-    biases = [b.detach().to(device="cpu", dtype=dtype).clone().contiguous() for _, b in layers]
-    specs: list[_Spec | None] = [None]
-    for w, b in zip(weights[1:], biases[1:], strict=True):
-        rows = torch.cat([w, -w])
-        pos, neg = rows.clamp(min=0), rows.clamp(max=0)
-        bias = torch.cat([b, -b])
-        specs.append(_Spec(rows, bias, pos, neg, pos.T.contiguous(), neg.T.contiguous()))
-    torch_params = _Params(
-        ops=_TORCH_OPS,
-        weights=tuple(weights),
-        biases=tuple(biases),
-        weights_t=tuple(w.T.contiguous() for w in weights),
-        abs_weights_t=tuple(w.abs().T.contiguous() for w in weights),
-        specs=tuple(specs),
-        tiny=torch.finfo(dtype).tiny,
-    )
-
-    def views(ts: tuple[torch.Tensor, ...]) -> tuple[np.ndarray, ...]:
-        return tuple(t.numpy() for t in ts)
-
-    numpy_params = _Params(
-        ops=_NUMPY_OPS,
-        weights=views(torch_params.weights),
-        biases=views(torch_params.biases),
-        weights_t=views(torch_params.weights_t),
-        abs_weights_t=views(torch_params.abs_weights_t),
-        specs=tuple(
-            None if s is None else _Spec(*views((s.rows, s.bias, s.pos, s.neg, s.pos_t, s.neg_t)))
-            for s in torch_params.specs
-        ),
-        tiny=torch_params.tiny,
-    )
-    return PreparedNet(torch_params, numpy_params)
+        if dtype not in _NUMPY_DTYPES:
+            raise TypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        to = _NUMPY_DTYPES[dtype]
+        return _from_arrays([w.astype(to) for w in net.weights], [b.astype(to) for b in net.biases])
+    seq = q_network(net)
+    key, keep = _state(seq)
+    entry = _PREPARED.get(seq)
+    if entry is None or entry.key != key:
+        entry = _Entry(key, keep)
+        _PREPARED[seq] = entry
+    prepared = entry.by_dtype.get(dtype)
+    if prepared is None:
+        prepared = _snapshot(seq, dtype)
+        entry.by_dtype[dtype] = entry.by_dtype[prepared.dtype] = prepared
+    return prepared
 
 
-def q_bounds(
-    net: Any, obs: Any, eps: Any, p: float = math.inf, method: str = "crown"
-) -> QBounds:
-    """Certified lower and upper bounds of every Q-value over the ``eps``-ball around ``obs``.
+# --------------------------------------------------------------------------------- the ball
+@dataclass(frozen=True, eq=False)
+class _Input:
+    """The ball in the network's dtype, its first layer done (exact: eq. 9 for one layer)."""
 
-    ``obs``: ``(n,)`` or ``(B, n)``; ``eps``: scalar, ``(n,)`` or ``(B, n)``, every entry >= 0 (zero
-    entries are exact inputs); ``p`` in {1, 2, inf}; ``method`` in {"ibp", "fast-lin", "crown"}.
-    Returns ``QBounds`` with ``(B, n_actions)`` tensors in the prepared network's dtype.
-    """
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
-    q = _dual(p)
-    prepared = prepare(net)
-    use_numpy = _batch_size(obs) <= _NUMPY_MAX_BATCH
-    params = prepared.numpy_params if use_numpy else prepared.torch_params
-    x0, eps_a = _check_inputs(prepared, obs, eps, use_numpy)
-    with torch.no_grad():
-        if method == "ibp":
-            lower, upper = _ibp(params, x0, eps_a, q)
-        else:
-            lower, upper = _linear_bounds(params, x0, eps_a, q, adaptive=method == "crown")[-1]
-    if use_numpy:
-        return QBounds(torch.from_numpy(lower), torch.from_numpy(upper))
-    return QBounds(lower, upper)
+    s_adv: np.ndarray  # (B, n_0): the observation, the ball's center
+    eps: np.ndarray  # (1 or B, n_moving): the radii of the inputs that move
+    w1: np.ndarray  # (n_1, n_moving): W^(1) restricted to them (exact inputs add nothing)
+    z1: np.ndarray  # (B, n_1): W^(1) s_adv + b^(1)
+    radius1: np.ndarray  # (1 or B, n_1): ||eps o W^(1)||_q, the first layer's half-width
+    q: float  # the dual norm's exponent
 
+    @property
+    def batch(self) -> int:
+        return len(self.s_adv)
 
-# --------------------------------------------------------------------------------- validation
-def _dual(p: Any) -> float:
-    if isinstance(p, bool) or not isinstance(p, int | float | np.integer | np.floating):
-        raise ValueError(f"p must be 1, 2 or inf, got {p!r}")
-    q = _DUAL.get(float(p))
-    if q is None:
-        raise ValueError(f"p must be 1, 2 or inf, got {p!r}")
-    return q
+    def rows(self, start: int, stop: int) -> _Input:
+        """The balls ``start:stop`` of the batch."""
+
+        def part(a: np.ndarray) -> np.ndarray:
+            return a if len(a) == 1 else a[start:stop]
+
+        return _Input(part(self.s_adv), part(self.eps), self.w1, part(self.z1), part(self.radius1),
+                      self.q)
 
 
-def _batch_size(obs: Any) -> int:
-    shape = getattr(obs, "shape", None)
-    if shape is None:
-        shape = np.shape(obs)
-    return 1 if len(shape) < 2 else int(shape[0])
+def _scaled_norm(c: np.ndarray, eps: np.ndarray, q: float) -> np.ndarray:
+    """``||eps o c||_q`` per row: ``c`` ``(R, w)`` or ``(B, R, w)``, ``eps`` ``(1 or B, w)``."""
+    if q == 1.0:  # sum_i eps_i |c_i|: one product (the L_inf ball, the paper's)
+        size = np.abs(c)
+        if c.ndim == 2:
+            return eps @ size.T
+        return size @ eps[0] if len(eps) == 1 else _matvec(size, eps)
+    return _dual_norm(c * eps[:, None, :], q)
 
 
-def _check_inputs(
-    net: PreparedNet, obs: Any, eps: Any, use_numpy: bool
-) -> tuple[Array, Array]:
-    """Return ``obs`` as ``(B, n)``, ``eps`` as ``(1 or B, n)`` arrays; ValueError if bad."""
-    n = net.n_inputs
-    if use_numpy:
-        dtype = _NUMPY_DTYPES[net.dtype]
-        x0 = _to_numpy(obs, dtype)
-    else:
-        x0 = torch.as_tensor(obs, dtype=net.dtype).detach().cpu()
-    if x0.ndim == 1:
-        x0 = x0[None, :]
-    if x0.ndim != 2 or x0.shape[1] != n:
-        raise ValueError(f"obs must have shape (n,) or (B, n) with n = {n}, got {tuple(x0.shape)}")
-    if not bool((abs(x0) < math.inf).all()):
-        raise ValueError("obs contains NaN or inf")
-    if isinstance(eps, int | float) and not isinstance(eps, bool):
-        if not math.isfinite(eps):
-            raise ValueError(f"eps must be finite, got {eps}")
-        if eps < 0:
-            raise ValueError(f"eps must be >= 0, got {eps}")
-        if use_numpy:
-            return x0, np.full((1, n), eps, dtype=dtype)
-        return x0, torch.full((1, n), float(eps), dtype=net.dtype)
-    if use_numpy:
-        eps_a = _to_numpy(eps, dtype)
-    else:
-        eps_a = torch.as_tensor(eps, dtype=net.dtype).detach().cpu()
-    batch = x0.shape[0]
-    if eps_a.ndim == 0:
-        eps_a = np.broadcast_to(eps_a, (1, n)) if use_numpy else eps_a.expand(1, n)
-    elif eps_a.ndim == 1 and eps_a.shape[0] == n:
-        eps_a = eps_a[None, :]
-    elif not (eps_a.ndim == 2 and eps_a.shape[1] == n and eps_a.shape[0] == batch):
-        raise ValueError(
-            f"eps must be a scalar or have shape (n,) = ({n},) or (B, n) = ({batch}, {n}) "
-            f"matching obs, got {tuple(eps_a.shape)}"
-        )
-    if not bool((abs(eps_a) < math.inf).all()):
-        raise ValueError("eps contains NaN or inf")
-    if not bool((eps_a >= 0).all()):
-        raise ValueError("eps must be >= 0 everywhere, got a negative entry")
-    return x0, eps_a
-
-
-def _to_numpy(value: Any, dtype: type) -> np.ndarray:
-    if isinstance(value, torch.Tensor):
-        value = value.detach().cpu().numpy()
-    return np.asarray(value, dtype=dtype)
-
-
-# --------------------------------------------------------------------------------- the math
-def _norm(scaled: Array, q: float, ops: _Ops) -> Array:
-    """Row norms ``||.||_q`` of coefficients already scaled by ``eps`` (last dimension)."""
+def _dual_norm(x: np.ndarray, q: float) -> np.ndarray:
+    """``||x||_q`` of each row (last axis): ``max_{||y||_p <= 1} x . y`` (the dual norm)."""
     if q == 1.0:
-        return abs(scaled).sum(-1)
+        return np.abs(x).sum(-1)
     if q == 2.0:
-        return (scaled * scaled).sum(-1) ** 0.5
-    return ops.amax(abs(scaled))
+        return np.sqrt(np.square(x).sum(-1))
+    return np.abs(x).max(-1)
 
 
-def _first_layer(p: _Params, x0: Array, eps: Array, q: float) -> tuple[Array, Array, Array]:
-    """Centre and radius of the first pre-activation (exact: paper eq. 9 for one linear layer).
+def _input(net: PreparedNet, ball: Ball) -> _Input:
+    if not isinstance(ball, Ball):
+        raise TypeError(f"expected a carrl.ball.Ball, got {type(ball).__name__}")
+    if ball.n != net.n_inputs:
+        raise ValueError(f"the ball has {ball.n} dimensions but the network {net.n_inputs} inputs")
+    # A center or eps beyond float32's range becomes inf here (numpy warns); the bounds through
+    # it are then not finite, which _relax or _finite turns into a ValueError.
+    s_adv, eps = ball.center.astype(net.W[1].dtype), ball.eps.astype(net.W[1].dtype)
+    w1 = net.W[1]
+    if ball.batch >= _LARGE_BATCH:  # for small batches the indexing costs more than it saves
+        moving = ball.moving
+        if not moving.all():
+            if not moving.any():
+                moving[0] = True  # keep one (zero-radius) column: the norms need one
+            w1, eps = w1[:, moving], eps[:, moving]
+    z1 = s_adv @ net.W[1].T + net.b[1]
+    radius1 = _scaled_norm(w1, eps, ball.q)
+    return _Input(s_adv, eps, w1, z1, radius1, ball.q)
 
-    Also returns ``W_0 o eps`` (``(n_1, n_0)``, or ``(B, n_1, n_0)`` for a per-entry ``eps``): the
-    last back-substitution step multiplies by it, so the final coefficients come out scaled by
-    ``eps`` and the dual norm is a plain row norm.
-    """
-    center = x0 @ p.weights_t[0] + p.biases[0]
-    scaled_w0 = p.weights[0] * (eps if eps.shape[0] == 1 else eps[:, None, :])
-    return center, _norm(scaled_w0, q, p.ops), scaled_w0
+
+def _finite(lower: np.ndarray, upper: np.ndarray, what: str) -> QBounds:
+    """``QBounds`` of the arrays, or ``ValueError`` if any bound overflowed (never NaN bounds)."""
+    # One sum per array is the fast check (inf and NaN propagate); a sum can overflow on its own,
+    # so only the elementwise check decides.
+    if not math.isfinite(lower.sum() + upper.sum()) and not (
+        np.isfinite(lower).all() and np.isfinite(upper).all()
+    ):
+        raise ValueError(
+            f"{what} bounds overflowed to inf or NaN in {lower.dtype.name}: eps is too large "
+            "for this network (the bounds would be meaningless)"
+        )
+    return QBounds(torch.from_numpy(lower), torch.from_numpy(upper))
 
 
-def _ibp(p: _Params, x0: Array, eps: Array, q: float) -> tuple[Array, Array]:
-    """Interval bound propagation (first layer exact over the L_p ball, boxes afterwards)."""
-    if q == 1.0:
-        center = x0 @ p.weights_t[0] + p.biases[0]
-        radius = eps @ p.abs_weights_t[0]
+Kernel = Callable[["PreparedNet", _Input], tuple[np.ndarray, np.ndarray]]
+
+
+def _run(net: Any, ball: Ball, kernel: Kernel, what: str) -> QBounds:
+    """Prepare, bound the balls (in chunks of ``net.chunk``) and check the result."""
+    net = prepare(net)
+    x = _input(net, ball)
+    if x.batch <= net.chunk:
+        lower, upper = kernel(net, x)
     else:
-        center, radius, _ = _first_layer(p, x0, eps, q)
-    for w_t, abs_w_t, b in zip(p.weights_t[1:], p.abs_weights_t[1:], p.biases[1:], strict=True):
-        lo = p.ops.clamp_min(center - radius, 0.0)
-        hi = p.ops.clamp_min(center + radius, 0.0)
-        center = ((lo + hi) * 0.5) @ w_t + b
-        radius = ((hi - lo) * 0.5) @ abs_w_t
+        parts = [kernel(net, x.rows(i, i + net.chunk)) for i in range(0, x.batch, net.chunk)]
+        lower = np.concatenate([lo for lo, _ in parts])
+        upper = np.concatenate([hi for _, hi in parts])
+    return _finite(lower, upper, what)
+
+
+# --------------------------------------------------------------------------------- IBP
+def ibp(net: Any, ball: Ball) -> QBounds:
+    """Interval bound propagation: the first layer exact over the L_p ball, boxes afterwards."""
+    return _run(net, ball, _ibp, "IBP")
+
+
+def _ibp(net: PreparedNet, x: _Input) -> tuple[np.ndarray, np.ndarray]:
+    center, radius = x.z1, x.radius1
+    for k in range(2, net.depth + 1):
+        lo = np.maximum(center - radius, 0)  # relu of the box [center - radius, center + radius]
+        hi = np.maximum(center + radius, 0)
+        center = ((hi + lo) * 0.5) @ net.W[k].T + net.b[k]
+        radius = ((hi - lo) * 0.5) @ net.abs_W[k].T
     return center - radius, center + radius
 
 
+# --------------------------------------------------------------------------------- linear bounds
 @dataclass(frozen=True, eq=False)
-class _Relaxation:
-    """ReLU lines on [l, u]: ``lower_slope * z <= relu(z) <= upper_slope * z + intercept``."""
+class _Relu:
+    """One layer's ReLU lines on ``[l, u]`` (eq. 7): ``alpha z <= relu(z) <= D (z - l)``.
 
-    lower_slope: Array  # CROWN: 0 or 1 on unstable neurons; Fast-Lin: = upper_slope
-    upper_slope: Array  # u / (u - l) on unstable neurons, 1 active, 0 inactive
-    intercept: Array  # -upper_slope * l on unstable neurons, else 0
-    slope_gap: Array | None  # upper_slope - lower_slope (CROWN only)
-
-
-def _relax(p: _Params, lower: Array, upper: Array, adaptive: bool) -> _Relaxation:
-    up = p.ops.clamp_min(upper, 0.0)
-    neg_lo = p.ops.clamp_min(-lower, 0.0)
-    # 0/0 only where l = u = 0: relu is exactly 0 there, slope 0 is right.
-    slope = up / p.ops.clamp_min(up + neg_lo, p.tiny)
-    neg_lo *= slope
-    if not adaptive:
-        return _Relaxation(slope, slope, neg_lo, None)
-    lower_slope = p.ops.cast(upper + lower > 0, slope)  # 1 if u > -l (active: 1, inactive: 0)
-    return _Relaxation(lower_slope, slope, neg_lo, slope - lower_slope)
-
-
-def _rowdot(coeff: Array, vec: Array) -> Array:
-    """``coeff[b] @ vec[b]`` for ``(B, S, n)`` and ``(B, n)``, as one batched row-times-matrix."""
-    return (vec[:, None, :] @ coeff.mT)[:, 0]
-
-
-def _crown_back_substitute(
-    p: _Params, k: int, relax: list[_Relaxation], center0: Array, scaled_w0: Array, q: float
-) -> Array:
-    """CROWN lower bounds of the rows ``[W_k; -W_k]`` acting on ``relu(z_{k-1})``.
-
-    Each ReLU is replaced by its lower line where the row's coefficient is >= 0 and by its upper
-    line where it is < 0; each Linear is folded in. Returns ``(B, 2 n_k)``: the first half are
-    lower bounds of ``z_k``, the second half negated upper bounds. The first layer is folded in
-    through its centre ``W_0 obs + b_0`` (the constant, including the ``A obs`` term of eq. 9) and
-    ``W_0 o eps`` (so the final coefficients are ``eps o A`` and the dual norm a row norm).
+    Arrays are ``(B, n_k)``. On active neurons ``D = alpha = 1`` and on inactive ones 0, so one
+    formula covers all three cases; ``l_neg = min(l, 0)`` is the ``l`` of ``H`` (it is 0 where a
+    neuron is active; where inactive ``D = 0`` removes it).
     """
-    spec = p.specs[k]
-    assert spec is not None
-    j = k - 1
-    r = relax[j]
-    assert r.slope_gap is not None
-    bias = center0 if j == 0 else p.biases[j]
-    weight = scaled_w0 if j == 0 else p.weights[j]
-    # The first ReLU meets the fixed rows [W_k; -W_k], so the coefficient signs are the weights'.
-    const = (r.lower_slope * bias) @ spec.pos_t + spec.bias
-    const += (r.upper_slope * bias + r.intercept) @ spec.neg_t
-    if 2 * weight.shape[-1] < spec.rows.shape[0]:
-        # Few columns after this Linear (the inputs that move): scale W_j, not the 2 n_k rows.
-        w_t = weight.mT
-        coeff = (w_t * r.upper_slope[:, None, :]) @ spec.neg_t
-        coeff += (w_t * r.lower_slope[:, None, :]) @ spec.pos_t
-        coeff = coeff.mT
-    else:
-        coeff = p.ops.mul_into(spec.rows, r.lower_slope[:, None, :], ("crown", k))
-        coeff = p.ops.addcmul(coeff, spec.neg, r.slope_gap[:, None, :])
-        coeff = p.ops.matmul_into(coeff, weight, ("crown", k, k - 1))
-    for j in range(k - 2, -1, -1):
-        r = relax[j]
-        assert r.slope_gap is not None
-        neg = p.ops.clamp_max_into(coeff, 0.0, ("crown-neg", k, j))
-        if j == 0:
-            # Last ReLU and the first layer in two products, one per line, so the large
-            # coefficient array is read, not rewritten: coeff o lower_slope + neg o slope_gap.
-            alpha, gap = r.lower_slope, r.slope_gap
-            lower_line = p.ops.cat([alpha[:, :, None] * scaled_w0, (alpha * center0)[:, :, None]])
-            upper_extra = p.ops.cat(
-                [gap[:, :, None] * scaled_w0, (gap * center0 + r.intercept)[:, :, None]]
-            )
-            folded = coeff @ lower_line
-            folded += neg @ upper_extra
-            const += folded[..., -1]
-            coeff = folded[..., :-1]
-        else:
-            const += _rowdot(neg, r.intercept)
-            coeff *= r.lower_slope[:, None, :]
-            coeff = p.ops.addcmul(coeff, neg, r.slope_gap[:, None, :])
-            const += coeff @ p.biases[j]
-            coeff = p.ops.matmul_into(coeff, p.weights[j], ("crown", k, j))
-    return const - _norm(coeff, q, p.ops)
+
+    D: np.ndarray  # upper slope u / (u - l) (paper: D^(k))
+    alpha: np.ndarray  # lower slope: D (Fast-Lin) or 0/1 (CROWN)
+    gap: np.ndarray | None  # D - alpha; None when alpha is D
+    l_neg: np.ndarray
 
 
-def _fastlin_back_substitute(
-    p: _Params, k: int, relax: list[_Relaxation], center0: Array, scaled_w0: Array, q: float
-) -> tuple[Array, Array]:
-    """Fast-Lin lower and upper bounds of ``z_k`` (``(B, n_k)`` each).
+def _fast_lin_slope(lower: np.ndarray, upper: np.ndarray, D: np.ndarray) -> np.ndarray:
+    return D
 
-    With one slope for both ReLU lines the coefficients of the lower and the upper bound are the
-    same matrix (the paper's ``A``); only the intercepts differ: a negative coefficient takes the
-    upper line's intercept into the lower bound, a positive one into the upper bound. So Fast-Lin
-    propagates one matrix where CROWN propagates two.
+
+def _crown_slope(lower: np.ndarray, upper: np.ndarray, D: np.ndarray) -> np.ndarray:
+    return (upper + lower > 0).astype(D.dtype)  # 1 if u > -l: also 1 active, 0 inactive
+
+
+LowerSlope = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+
+
+def _relax(lower: np.ndarray, upper: np.ndarray, lower_slope: LowerSlope, k: int) -> _Relu:
+    u_pos = np.maximum(upper, 0)
+    l_neg = np.minimum(lower, 0)
+    width = u_pos - l_neg
+    if not width.max() < math.inf:  # also False for NaN
+        raise ValueError(
+            f"the bounds of layer {k} overflowed to inf or NaN in {width.dtype.name}: eps is too "
+            "large for this network (the ReLU lines would be unsound)"
+        )
+    # u / (u - l): 1 where l >= 0 (l_neg = 0), 0 where u <= 0; 0/0 only if l = u = 0 (relu = 0).
+    D = u_pos / np.maximum(width, np.finfo(width.dtype).tiny)
+    alpha = lower_slope(lower, upper, D)
+    return _Relu(D, alpha, None if alpha is D else D - alpha, l_neg)
+
+
+def _matvec(A: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``A v`` row by row: ``A`` ``(n, m)`` or ``(B, n, m)``, ``v`` ``(m,)`` or ``(B, m)``."""
+    if v.ndim == 1:
+        return A @ v
+    if A.ndim == 2:
+        return v @ A.T
+    return (A @ v[:, :, None])[:, :, 0]
+
+
+@dataclass(eq=False)
+class _Rows:
+    """Linear bounds ``c a^(j) + lower_const`` (and, Fast-Lin only, ``+ upper_const``) in progress.
+
+    ``c``: the coefficients of the current layer's input, ``(n_rows, n_j)`` before the first step
+    (the rows of ``W^(k)``, read-only, the same for every ball), ``(B, n_rows, n_j)`` after it
+    (made by the previous step: a step may overwrite it, which saves batch-sized allocations).
     """
-    spec = p.specs[k]
-    assert spec is not None
-    n = p.weights[k].shape[0]
-    j = k - 1
-    r = relax[j]
-    bias = center0 if j == 0 else p.biases[j]
-    weight = scaled_w0 if j == 0 else p.weights[j]
-    common = (r.upper_slope * bias) @ p.weights_t[k] + p.biases[k]
-    lower = r.intercept @ spec.neg_t[:, :n] + common  # W_k^- columns
-    upper = r.intercept @ spec.pos_t[:, :n] + common  # W_k^+ columns
-    if 2 * weight.shape[-1] < n:
-        coeff = ((weight.mT * r.upper_slope[:, None, :]) @ p.weights_t[k]).mT
+
+    c: np.ndarray
+    lower_const: np.ndarray
+    upper_const: np.ndarray | None
+
+    def add(self, lower: np.ndarray, upper: np.ndarray | None = None) -> None:
+        """Add to the constants (``upper`` defaults to ``lower``)."""
+        self.lower_const = self.lower_const + lower
+        if self.upper_const is not None:
+            self.upper_const = self.upper_const + (lower if upper is None else upper)
+
+
+def _substitute(rows: _Rows, r: _Relu, nxt: np.ndarray, nxt_const: np.ndarray) -> None:
+    """Replace ``a^(j) = relu(z^(j))`` by its lines, then ``z^(j)`` by ``nxt a^(j-1) + nxt_const``.
+
+    For a lower bound each entry takes the lower line where its coefficient is >= 0 and the upper
+    one where it is < 0: ``A^(j) = c+ alpha + c- D = c alpha + c- (D - alpha)``, and the upper
+    line's intercept gives ``-A^(j) H^(j) = -c- (D l)``. Then ``c <- A^(j) W^(j)`` (the paper's
+    ``A^(j-1) = A^(j) W^(j) D^(j-1)`` one step on) and ``const += A^(j) b^(j)``. With
+    ``upper_const`` (Fast-Lin, where ``alpha = D``), the upper bound of the same rows shares
+    ``A^(j)`` and takes the intercept where the coefficient is > 0: ``-c+ (D l)``.
+    """
+    d_l = r.D * r.l_neg  # D l: the upper line's intercept is -D l (>= 0)
+    if nxt.shape[-1] < rows.c.shape[-2] and len(d_l) >= _LARGE_BATCH:
+        _substitute_into_narrow(rows, r, nxt, nxt_const, d_l)
+        return
+    c = rows.c
+    owned = c.ndim == 3
+    neg = np.minimum(c, 0)  # c-
+    h = _matvec(neg, d_l)  # c- (D l) = A^(j) H^(j) of the lower bound
+    if rows.upper_const is not None:
+        rows.upper_const = rows.upper_const - (_matvec(c, d_l) - h)  # c+ (D l) = c (D l) - c- (D l)
+    rows.lower_const = rows.lower_const - h
+    if not owned:  # A^(j) b^(j) through the fixed rows: no pass over a batch-sized A
+        a_b = (r.alpha * nxt_const) @ c.T
+        if r.gap is not None:
+            a_b += (r.gap * nxt_const) @ neg.T
+    A = np.multiply(c, r.alpha[:, None, :], out=c if owned else None)  # A^(j) = c alpha ...
+    spare = neg if owned else None  # a batch-sized array of ours, free once A is made
+    if r.gap is not None:  # ... + c- (D - alpha)
+        spare = np.multiply(neg, r.gap[:, None, :], out=spare)
+        A += spare
+    if owned:
+        a_b = _matvec(A, nxt_const)
+    rows.add(a_b)  # A^(j) (b^(j) - H^(j)): the H part is done above
+    if spare is not None and spare.shape[-1] == nxt.shape[-1]:
+        rows.c = np.matmul(A, nxt, out=spare)  # fewer fresh batch-sized arrays: page faults
     else:
-        coeff = p.ops.mul_into(p.weights[k], r.upper_slope[:, None, :], ("fast-lin", k))
-        coeff = p.ops.matmul_into(coeff, weight, ("fast-lin", k, k - 1))
-    for j in range(k - 2, -1, -1):
-        r = relax[j]
-        neg_part = _rowdot(p.ops.clamp_max_into(coeff, 0.0, ("fast-lin-neg", k, j)), r.intercept)
-        lower += neg_part
-        upper -= neg_part
-        if j == 0:
-            # Last ReLU and the first layer in one product that reads the coefficients once.
-            d, t = r.upper_slope, r.intercept
-            folded = coeff @ p.ops.cat(
-                [d[:, :, None] * scaled_w0, (d * center0)[:, :, None], t[:, :, None]]
-            )
-            lower += folded[..., -2]
-            upper += folded[..., -2] + folded[..., -1]
-            coeff = folded[..., :-2]
+        rows.c = A @ nxt
+
+
+def _substitute_into_narrow(
+    rows: _Rows, r: _Relu, nxt: np.ndarray, nxt_const: np.ndarray, d_l: np.ndarray
+) -> None:
+    """``_substitute`` onto an ``nxt`` with fewer columns than there are rows: same numbers.
+
+    This is the last step onto the moving inputs (``W^(1)``'s columns with ``eps > 0``). Forming
+    ``A^(j)`` would write a ``(B, n_rows, n_j)`` array only to multiply it by ``(n_j, n_moving)``;
+    scaling ``nxt``'s rows instead, ``(c diag(alpha)) nxt = c (alpha nxt)``, writes ``(B, n_j,
+    n_moving)``. The constants ride along as extra columns of the same products.
+    """
+    c = rows.c
+    batch, (n_j, width) = len(d_l), nxt.shape
+    right = np.empty((batch, width + 1, n_j), dtype=d_l.dtype)  # [nxt | nxt_const], as rows
+    right[:, :width] = nxt.T
+    right[:, width] = nxt_const
+    lines = right * r.alpha[:, None, :]
+    if rows.upper_const is not None:  # Fast-Lin: c (D l) too, for c+ (D l) = c (D l) - c- (D l)
+        lines = np.concatenate([lines, d_l[:, None, :]], axis=1)
+    out = _rows_times(c, lines)  # c alpha [nxt | nxt_const | D l]
+    neg_right = d_l[:, None, :]
+    if r.gap is not None:
+        neg_right = np.concatenate([right * r.gap[:, None, :], neg_right], axis=1)
+    neg = np.minimum(c, 0, out=c if c.ndim == 3 else None)  # c-
+    neg_out = _rows_times(neg, neg_right)  # c- [(D - alpha) nxt | (D - alpha) nxt_const | D l]
+    h = neg_out[..., -1]  # c- (D l) = A^(j) H^(j) of the lower bound
+    new_c, a_b = out[..., :width], out[..., width]
+    if r.gap is not None:
+        new_c = new_c + neg_out[..., :width]
+        a_b = a_b + neg_out[..., width]
+    rows.add(a_b - h, None if rows.upper_const is None else a_b - (out[..., width + 1] - h))
+    rows.c = new_c
+
+
+def _rows_times(c: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """``c @ right^T`` per ball: ``c`` ``(R, n)`` or ``(B, R, n)``, ``right`` ``(B, w, n)``.
+
+    Returns ``(B, R, w)``; fixed rows ``c`` meet the whole batch in one matrix product.
+    """
+    if c.ndim == 3:
+        return c @ right.mT
+    batch, w, n = right.shape
+    return (right.reshape(batch * w, n) @ c.T).reshape(batch, w, -1).mT
+
+
+def _back_substitute(
+    net: PreparedNet, x: _Input, relus: list[_Relu | None], k: int, lower_slope: LowerSlope
+) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper bounds of ``z^(k)`` (``(B, n_k)`` each), ``k >= 2``: paper eq. 9.
+
+    Starts from ``z^(k) = W^(k) a^(k-1) + b^(k)`` (``A^(k) = 1``) and substitutes the layers
+    ``k-1, ..., 1`` (``_substitute``). The last step substitutes ``z^(1) = W^(1) s + b^(1)``
+    with the constant ``W^(1) s_adv + b^(1)``, so the constant ends as ``A^(0) s_adv + b^(k) +
+    sum_j A^(j) (b^(j) - H^(j))`` and the coefficients as ``A^(0)`` (its moving columns); the
+    closed form over the ball then subtracts ``||eps o A^(0)||_q``. Fast-Lin bounds the rows of
+    ``W^(k)`` both ways with one ``A``; CROWN's lower and upper lines differ per sign, so it
+    lower-bounds the rows ``[W^(k); -W^(k)]`` and negates the second half.
+    """
+    shared = lower_slope is _fast_lin_slope
+    if shared:
+        rows = _Rows(net.W[k], net.b[k], net.b[k])
+    else:
+        rows = _Rows(net.W_both[k], net.b_both[k], None)
+    for j in range(k - 1, 0, -1):
+        relu = relus[j]
+        assert relu is not None
+        if j == 1:
+            _substitute(rows, relu, x.w1, x.z1)
         else:
-            upper += _rowdot(coeff, r.intercept)
-            coeff *= r.upper_slope[:, None, :]
-            shift = coeff @ p.biases[j]
-            coeff = p.ops.matmul_into(coeff, p.weights[j], ("fast-lin", k, j))
-            lower += shift
-            upper += shift
-    radius = _norm(coeff, q, p.ops)
-    return lower - radius, upper + radius
+            _substitute(rows, relu, net.W[j], net.b[j])
+    norm = _scaled_norm(rows.c, x.eps, x.q)  # ||eps o A^(0)||_q
+    lower = rows.lower_const - norm
+    if shared:
+        assert rows.upper_const is not None
+        return lower, rows.upper_const + norm
+    n = net.W[k].shape[0]
+    return lower[:, :n], -lower[:, n:]
 
 
 def _linear_bounds(
-    p: _Params, x0: Array, eps: Array, q: float, adaptive: bool
-) -> list[tuple[Array, Array]]:
-    """Fast-Lin (``adaptive=False``) or CROWN bounds ``(l_k, u_k)`` of every pre-activation."""
-    center0, radius0, scaled_w0 = _first_layer(p, x0, eps, q)
-    if x0.shape[0] >= _DROP_EXACT_INPUTS_MIN_BATCH:
-        moving = (eps != 0).any(0)
-        if not bool(moving.all()):
-            if not bool(moving.any()):
-                moving[0] = True  # keep one (zero) column: the norms need one
-            scaled_w0 = scaled_w0[..., moving]
-    bounds = [(center0 - radius0, center0 + radius0)]
-    relax: list[_Relaxation] = []
-    for k in range(1, len(p.weights)):
-        relax.append(_relax(p, *bounds[-1], adaptive))
-        if adaptive:
-            both = _crown_back_substitute(p, k, relax, center0, scaled_w0, q)
-            n = both.shape[1] // 2
-            bounds.append((both[:, :n], -both[:, n:]))
-        else:
-            bounds.append(_fastlin_back_substitute(p, k, relax, center0, scaled_w0, q))
+    net: PreparedNet, x: _Input, lower_slope: LowerSlope
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``[(l^(k), u^(k)) for k = 1..m]``: every layer's bounds from the relaxed layers below."""
+    bounds = [(x.z1 - x.radius1, x.z1 + x.radius1)]
+    relus: list[_Relu | None] = [None]
+    for k in range(2, net.depth + 1):
+        relus.append(_relax(*bounds[-1], lower_slope, k - 1))
+        bounds.append(_back_substitute(net, x, relus, k, lower_slope))
     return bounds
 
 
-# --------------------------------------------------------------------------------- exact MILP
-def exact_q_lower(net: Any, obs: Any, eps: Any, p: float = math.inf) -> np.ndarray:
-    """Exact ``min_{s in ball} Q(s, a)`` for every action by mixed-integer programming.
+def fast_lin(net: Any, ball: Ball) -> QBounds:
+    """Fast-Lin (the paper's relaxation): one slope ``u / (u - l)`` for both ReLU lines."""
+    return _run(net, ball, _fast_lin, "Fast-Lin")
 
-    Big-M encoding of every ReLU with its (float64 CROWN) pre-activation bounds, solved by scipy's
-    HiGHS ``milp`` with presolve off (REFERENCE.md: presolve returned a wrong optimum on such
-    encodings) and a 1e-9 relative gap. ``p`` in {1, inf}; for p = 1 with vector ``eps`` the
-    constraint ``sum_i |s_i - obs_i| / eps_i <= 1`` uses one auxiliary variable per input.
-    Exponential in the number of unstable ReLUs: for small networks and balls.
-    Returns ``(B, n_actions)`` float64.
+
+def crown(net: Any, ball: Ball) -> QBounds:
+    """CROWN (an extension of ours): Fast-Lin's upper line, lower slope 1 if ``u > -l`` else 0."""
+    return _run(net, ball, _crown, "CROWN")
+
+
+def _fast_lin(net: PreparedNet, x: _Input) -> tuple[np.ndarray, np.ndarray]:
+    return _linear_bounds(net, x, _fast_lin_slope)[-1]
+
+
+def _crown(net: PreparedNet, x: _Input) -> tuple[np.ndarray, np.ndarray]:
+    return _linear_bounds(net, x, _crown_slope)[-1]
+
+
+def layer_bounds(
+    net: Any, ball: Ball, method: str = "crown"
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``[(l^(k), u^(k))]`` for ``k = 1..m`` (numpy, the net's dtype) of Fast-Lin or CROWN.
+
+    The pre-activation bounds the relaxations are built on; the exact MILP uses them as big-M.
     """
-    q = _dual(p)
-    if q == 2.0:
-        raise ValueError("exact_q_lower supports p in {1, inf}; p = 2 is not a linear constraint")
-    prepared = prepare(net, dtype=torch.float64)
-    params = prepared.numpy_params
-    x0, eps_a = _check_inputs(prepared, obs, eps, use_numpy=True)
-    eps_a = np.broadcast_to(eps_a, x0.shape)
-    layer_bounds = _linear_bounds(params, x0, eps_a, q, adaptive=True)[:-1]
-    out = np.empty((x0.shape[0], params.weights[-1].shape[0]))
-    for i in range(x0.shape[0]):
-        hidden = [(lo[i], hi[i]) for lo, hi in layer_bounds]
-        for action in range(out.shape[1]):
-            out[i, action] = _milp_minimum(
-                params, x0[i], eps_a[i], q == math.inf, hidden, action
-            )[0]
-    return out
+    slopes = {"fast-lin": _fast_lin_slope, "crown": _crown_slope}
+    if method not in slopes:
+        raise ValueError(f"unknown method {method!r} for layer bounds; expected one of "
+                         f"{tuple(slopes)}")
+    net = prepare(net)
+    bounds = _linear_bounds(net, _input(net, ball), slopes[method])
+    for k, (lo, hi) in enumerate(bounds, start=1):
+        _finite(lo, hi, f"layer {k}")
+    return bounds
 
 
-def _milp_minimum(
-    params: _Params,
-    x0: np.ndarray,
-    eps: np.ndarray,
-    l1_ball: bool,
-    hidden: list[tuple[np.ndarray, np.ndarray]],
-    action: int,
-) -> tuple[float, np.ndarray]:
-    """Minimise Q(s, action) over the ball; returns the minimum and the minimising input."""
-    from scipy.optimize import Bounds, LinearConstraint, milp
-    from scipy.sparse import coo_array
+# --------------------------------------------------------------------------------- by name
+BOUND_METHODS: dict[str, Callable[[Any, Ball], QBounds]] = {
+    "ibp": ibp,
+    "fast-lin": fast_lin,
+    "crown": crown,
+}
+METHODS = tuple(BOUND_METHODS)
 
-    weights, biases = params.weights, params.biases
-    n0 = x0.shape[0]
-    lb: list[np.ndarray] = [x0 - eps]
-    ub: list[np.ndarray] = [x0 + eps]
-    integrality: list[np.ndarray] = [np.zeros(n0)]
-    rows, cols, vals, row_lo, row_hi = [], [], [], [], []
-    n_rows = 0
-    n_vars = n0
 
-    def add_rows(r: np.ndarray, c: np.ndarray, v: np.ndarray, lo: np.ndarray, hi: np.ndarray):
-        nonlocal n_rows
-        rows.append(r + n_rows)
-        cols.append(c)
-        vals.append(v)
-        row_lo.append(lo)
-        row_hi.append(hi)
-        n_rows += lo.shape[0]
+def q_bounds(
+    net: Any, obs: Any, eps: Any, p: float = math.inf, method: str = "fast-lin"
+) -> QBounds:
+    """Certified bounds of every Q-value over ``Ball(obs, eps, p)`` by ``method``.
 
-    idx = np.arange(n0)
-    if l1_ball:  # t_i >= |s_i - x0_i| / eps_i, sum t <= 1
-        t = n_vars + idx
-        lb.append(np.zeros(n0))
-        ub.append(np.ones(n0))
-        integrality.append(np.zeros(n0))
-        n_vars += n0
-        r = np.concatenate([idx, idx, n0 + idx, n0 + idx])
-        c = np.concatenate([idx, t, idx, t])
-        v = np.concatenate([np.ones(n0), -eps, -np.ones(n0), -eps])
-        add_rows(r, c, v, np.full(2 * n0, -np.inf), np.concatenate([x0, -x0]))
-        add_rows(np.zeros(n0, dtype=int), t, np.ones(n0), np.array([-np.inf]), np.array([1.0]))
-
-    prev = idx  # variable indices of the previous layer's outputs (the input first)
-    for (w, b), (lo_z, hi_z) in zip(zip(weights, biases, strict=False), hidden, strict=False):
-        n_out, n_in = w.shape
-        # Widen the bounds a hair so float rounding cannot cut off a feasible point.
-        margin = 1e-9 * (1.0 + np.maximum(np.abs(lo_z), np.abs(hi_z)))
-        lo_z, hi_z = lo_z - margin, hi_z + margin
-        a = n_vars + np.arange(n_out)  # post-activations
-        d = a + n_out  # binaries: 1 = active
-        n_vars += 2 * n_out
-        lb += [np.zeros(n_out), (lo_z >= 0).astype(float)]
-        ub += [np.maximum(hi_z, 0.0), (hi_z > 0).astype(float)]
-        integrality += [np.zeros(n_out), np.ones(n_out)]
-        out_idx = np.repeat(np.arange(n_out), n_in)
-        in_idx = np.tile(prev, n_out)
-        flat_w = w.reshape(-1)
-        ones = np.ones(n_out)
-        # a - W a_prev >= b
-        add_rows(
-            np.concatenate([np.arange(n_out), out_idx]),
-            np.concatenate([a, in_idx]),
-            np.concatenate([ones, -flat_w]),
-            b,
-            np.full(n_out, np.inf),
-        )
-        # a - u d <= 0
-        add_rows(
-            np.concatenate([np.arange(n_out)] * 2),
-            np.concatenate([a, d]),
-            np.concatenate([ones, -hi_z]),
-            np.full(n_out, -np.inf),
-            np.zeros(n_out),
-        )
-        # a - W a_prev - l d <= b - l
-        add_rows(
-            np.concatenate([np.arange(n_out), out_idx, np.arange(n_out)]),
-            np.concatenate([a, in_idx, d]),
-            np.concatenate([ones, -flat_w, -lo_z]),
-            np.full(n_out, -np.inf),
-            b - lo_z,
-        )
-        prev = a
-    cost = np.zeros(n_vars)
-    cost[prev] = weights[-1][action]
-    matrix = coo_array(
-        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-        shape=(n_rows, n_vars),
-    ).tocsr()
-    result = milp(
-        cost,
-        integrality=np.concatenate(integrality),
-        bounds=Bounds(np.concatenate(lb), np.concatenate(ub)),
-        constraints=LinearConstraint(matrix, np.concatenate(row_lo), np.concatenate(row_hi)),
-        options={"presolve": False, "mip_rel_gap": 1e-9},
-    )
-    if result.status != 0 or result.x is None:
-        raise RuntimeError(f"MILP for action {action} failed: {result.message}")
-    return float(result.fun + biases[-1][action]), result.x[:n0]
+    ``obs``: ``(n,)`` or ``(B, n)``; ``eps``: scalar, ``(n,)`` or ``(B, n)``, every entry >= 0
+    (zero entries pin their input); ``p`` in {1, 2, inf}; ``method`` in ``METHODS`` (default the
+    paper's Fast-Lin). Returns ``QBounds`` of ``(B, n_actions)`` tensors in the network's dtype.
+    """
+    technique = BOUND_METHODS.get(method)
+    if technique is None:
+        raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
+    return technique(net, Ball(obs, eps, p))

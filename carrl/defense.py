@@ -15,11 +15,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from carrl.bounds import METHODS, QBounds, prepare, q_bounds
 from carrl.networks import q_network
 
 __all__ = ["CARRLPolicy", "Decision", "eps_vector", "certified_actions"]
-
-METHODS = ("ibp", "fast-lin", "crown")
 
 
 def eps_vector(eps: float, n: int, mask: Any = None) -> np.ndarray:
@@ -72,19 +71,20 @@ class CARRLPolicy:
     ``net_or_model``: an ``nn.Sequential``, SB3 ``DQN`` or ``QNetwork`` (see
     ``carrl.networks``). ``eps``: scalar (all dims), ``(n,)`` per-dimension radius, or ``(B, n)``
     one radius per row of a batch (sweeps run many ``eps`` in one batch). ``p``: the ball's norm.
-    ``method``: ``"ibp"``, ``"fast-lin"`` or ``"crown"``. After ``predict``, ``self.certified``
-    (bool per decision) and ``self.last_bounds`` (``QBounds``) describe the last call.
+    ``method``: one of ``carrl.bounds.METHODS`` (default the paper's ``"fast-lin"``). After
+    ``predict``, ``self.certified`` (bool per decision) and ``self.last_bounds`` (``QBounds``)
+    describe the last call.
     """
 
     def __init__(
-        self, net_or_model: Any, eps: Any = 0.0, p: float = float("inf"), method: str = "crown"
+        self, net_or_model: Any, eps: Any = 0.0, p: float = float("inf"), method: str = "fast-lin"
     ) -> None:
-        from carrl.bounds import prepare  # imported here: bounds may be replaced by a stand-in
-
         self.net = q_network(net_or_model)
-        self._prepared = prepare(self.net)  # the (W, b) layers, extracted once
-        self.n_inputs = int(self._prepared.n_inputs)
-        self.n_actions = int(self._prepared.n_outputs)
+        # Checks the layers; every decision bounds self.net itself (prepare's snapshot is
+        # re-made when its weights change), never a copy taken here.
+        prepared = prepare(self.net)
+        self.n_inputs = int(prepared.n_inputs)
+        self.n_actions = int(prepared.n_outputs)
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
         if p not in (1, 2, float("inf")):
@@ -113,8 +113,6 @@ class CARRLPolicy:
         Rows whose radius is all zero take the nominal forward pass (exactly the DQN's argmax,
         and cheaper); the others the certified lower bounds, all actions in one call.
         """
-        from carrl.bounds import QBounds, q_bounds
-
         s = torch.as_tensor(np.asarray(obs), dtype=self._param.dtype)
         if s.ndim != 2 or s.shape[1] != self.n_inputs:
             raise ValueError(f"obs must have shape (B, {self.n_inputs}), got {tuple(s.shape)}")
@@ -125,14 +123,14 @@ class CARRLPolicy:
         robust = (e > 0).any(axis=1)
         with torch.no_grad():
             if robust.all():
-                b = q_bounds(self._prepared, s, torch.as_tensor(e), p=self.p, method=self.method)
+                b = q_bounds(self.net, s, torch.as_tensor(e), p=self.p, method=self.method)
                 lower, upper = b.lower, b.upper
             else:
                 lower = self.net(s)
                 upper = lower.clone()
                 if robust.any():
                     idx = torch.as_tensor(np.flatnonzero(robust))
-                    b = q_bounds(self._prepared, s[idx], torch.as_tensor(e[robust]), p=self.p,
+                    b = q_bounds(self.net, s[idx], torch.as_tensor(e[robust]), p=self.p,
                                  method=self.method)
                     lower[idx], upper[idx] = b.lower.to(lower.dtype), b.upper.to(lower.dtype)
         actions = lower.argmax(dim=1)

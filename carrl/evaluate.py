@@ -34,6 +34,7 @@ from tqdm.auto import tqdm
 
 import carrl
 from carrl.attacks import PERTURBATIONS, Perturbation, UniformNoise, make_perturbation
+from carrl.bounds import METHODS
 from carrl.defense import CARRLPolicy
 from carrl.networks import linear_relu_layers, q_network
 
@@ -194,8 +195,8 @@ def sweep_config(
         raise ValueError(f"seeds must be a non-empty list of distinct integers, got {seeds}")
     if int(episodes_per_seed) != episodes_per_seed or episodes_per_seed < 1:
         raise ValueError(f"episodes_per_seed must be a positive integer, got {episodes_per_seed}")
-    if method not in ("ibp", "fast-lin", "crown"):
-        raise ValueError(f"unknown method {method!r}; expected 'ibp', 'fast-lin' or 'crown'")
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
     if p not in (1, 2, float("inf")):
         raise ValueError(f"p must be 1, 2 or inf, got {p!r}")
     if not (math.isfinite(time_ratio) and time_ratio > 0):

@@ -3,7 +3,8 @@
 Bounds, attacks and the CARRL policy accept a ``torch.nn.Sequential`` of ``Linear``/``ReLU``
 (``Flatten`` allowed), an SB3 ``DQN`` model, or its ``QNetwork``. They are converted here, at the
 edge, once: ``q_network`` gives the torch module to evaluate and differentiate,
-``linear_relu_layers`` the ``(W, b)`` list that bound propagation works on.
+``linear_modules`` the validated ``Linear`` layers and ``linear_relu_layers`` the ``(W, b)`` list
+that bound propagation works on.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from typing import Any
 import torch
 from torch import nn
 
-__all__ = ["q_network", "linear_relu_layers"]
+__all__ = ["q_network", "linear_modules", "linear_relu_layers"]
 
 
 def q_network(net: Any) -> nn.Sequential:
@@ -50,15 +51,15 @@ def _check_flatten_extractor(q_net_module: Any) -> None:
         )
 
 
-def linear_relu_layers(net: Any) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """Extract ``[(W1, b1), ..., (Wm, bm)]`` from an alternating Linear/ReLU network.
+def linear_modules(net: Any) -> list[tuple[int, nn.Linear]]:
+    """The ``Linear`` layers of an alternating Linear/ReLU network, with their index in it.
 
-    A ReLU is implied between consecutive pairs and none after the last. ``Flatten`` layers are
-    skipped (inputs are already flat vectors). Any other layer raises ``TypeError`` naming it.
-    The tensors are detached views of the network's parameters.
+    A ReLU is implied between consecutive Linear layers and none after the last. ``Flatten`` layers
+    are skipped (inputs are already flat vectors). Any other layer raises ``TypeError`` naming it.
+    The index (position in the ``nn.Sequential``) lets errors name the layer they are about.
     """
     seq = q_network(net)
-    layers: list[tuple[torch.Tensor, torch.Tensor]] = []
+    linears: list[tuple[int, nn.Linear]] = []
     expect_linear = True
     for index, module in enumerate(seq):
         if isinstance(module, nn.Flatten):
@@ -66,8 +67,7 @@ def linear_relu_layers(net: Any) -> list[tuple[torch.Tensor, torch.Tensor]]:
         if isinstance(module, nn.Linear):
             if not expect_linear:
                 raise TypeError(f"layer {index}: two Linear layers without a ReLU between them")
-            bias = module.bias if module.bias is not None else torch.zeros(module.out_features)
-            layers.append((module.weight.detach(), bias.detach()))
+            linears.append((index, module))
             expect_linear = False
         elif isinstance(module, nn.ReLU):
             if expect_linear:
@@ -78,8 +78,21 @@ def linear_relu_layers(net: Any) -> list[tuple[torch.Tensor, torch.Tensor]]:
                 f"unsupported layer {index}: {type(module).__name__} "
                 "(only Linear, ReLU and Flatten can be bounded)"
             )
-    if not layers:
+    if not linears:
         raise TypeError("the network has no Linear layer")
     if expect_linear:
         raise TypeError("the network ends with a ReLU; the Q-value layer must be Linear")
+    return linears
+
+
+def linear_relu_layers(net: Any) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Extract ``[(W1, b1), ..., (Wm, bm)]`` from an alternating Linear/ReLU network.
+
+    The structure rules are ``linear_modules``'. The tensors are detached views of the network's
+    parameters (a Linear without bias gets a zero bias).
+    """
+    layers = []
+    for _, module in linear_modules(net):
+        bias = module.bias if module.bias is not None else torch.zeros(module.out_features)
+        layers.append((module.weight.detach(), bias.detach()))
     return layers

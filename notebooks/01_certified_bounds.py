@@ -45,10 +45,12 @@ from IPython.display import Markdown, display
 from matplotlib.figure import Figure
 
 from carrl.attacks import UniformNoise
-from carrl.bounds import exact_q_lower, q_bounds
+from carrl.ball import Ball
+from carrl.bounds import q_bounds
 from carrl.defense import eps_vector
 from carrl.envs import ACTIONS, OBS_NAMES, OTHER_POSITION, test_cases
 from carrl.evaluate import rollout
+from carrl.exact import exact_q_bounds
 from carrl.networks import q_network
 from carrl.plots import draw_trajectory, q_bounds_per_action, save_figure
 from carrl.train import load_model
@@ -122,7 +124,7 @@ rows = [{"method": "nominal", "action": a, "value": v} for a, v in enumerate(nom
 for method in ("ibp", "fast-lin", "crown"):
     lower = q_bounds(net, obs, eps_vec, method=method).lower[0].numpy()
     rows += [{"method": method, "action": a, "value": v} for a, v in enumerate(lower)]
-exact = exact_q_lower(net, obs, eps_vec)[0]
+exact = exact_q_bounds(net, Ball(obs, eps_vec)).lower[0].numpy()
 rows += [{"method": "exact (MILP)", "action": a, "value": v} for a, v in enumerate(exact)]
 table = pd.DataFrame(rows)
 fig = q_bounds_per_action(table, actions_deg=np.degrees(ACTIONS))

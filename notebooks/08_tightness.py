@@ -17,7 +17,7 @@
 # makes the agent more conservative than the ball itself justifies. The paper relies on
 # Fast-Lin, whose bounds its authors report to lie within about 10 % (at most 35 %) of LP-based
 # bounds. Here we measure, on states from real episodes of the shipped DQN, how far below the
-# *exact* minimum (a mixed-integer program, `carrl.bounds.exact_q_lower`) each relaxation's
+# *exact* minimum (a mixed-integer program, `carrl.exact.exact_q_bounds`) each relaxation's
 # lower bound lies, as ε grows: interval bound propagation (IBP), Fast-Lin and CROWN.
 #
 # Two measures per state, action and ε: the absolute gap `exact - lower` (Q units), and the
@@ -39,10 +39,12 @@ import pandas as pd
 import torch
 from IPython.display import Markdown, display
 
-from carrl.bounds import exact_q_lower, prepare, q_bounds
+from carrl.ball import Ball
+from carrl.bounds import prepare, q_bounds
 from carrl.defense import eps_vector
 from carrl.envs import OBS_NAMES, OTHER_POSITION, test_cases
 from carrl.evaluate import rollout
+from carrl.exact import exact_q_bounds
 from carrl.networks import q_network
 from carrl.plots import bound_tightness, save_figure
 from carrl.train import load_model
@@ -79,7 +81,7 @@ with torch.no_grad():
 for eps in eps_values:
     eps_vec = eps_vector(eps, len(OBS_NAMES), OTHER_POSITION)
     start = time.perf_counter()
-    exact = exact_q_lower(prepared, states, eps_vec)
+    exact = exact_q_bounds(prepared, Ball(states, eps_vec)).lower.numpy()
     timing["exact (MILP)"] += time.perf_counter() - start
     drop = nominal - exact
     for method in ("ibp", "fast-lin", "crown"):

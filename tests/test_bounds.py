@@ -1,13 +1,15 @@
 """carrl.bounds: soundness (sampling + PGD), exactness, the interface and input validation.
 
 The helpers at the top (random nets, ball samplers, a small projected-gradient minimiser) are also
-used by tests/test_bounds_milp.py.
+used by tests/test_bounds_milp.py and tests/test_bounds_fresh.py. Equality with an independent
+reference implementation is in tests/test_bounds_reference.py.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -16,7 +18,18 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from torch import nn
 
-from carrl.bounds import METHODS, QBounds, _linear_bounds, exact_q_lower, prepare, q_bounds
+from carrl.ball import Ball
+from carrl.bounds import (
+    BOUND_METHODS,
+    METHODS,
+    QBounds,
+    crown,
+    fast_lin,
+    ibp,
+    layer_bounds,
+    prepare,
+    q_bounds,
+)
 
 INF = math.inf
 P_VALUES = (1, 2, INF)
@@ -129,15 +142,16 @@ def pgd_extremes(
 
 
 def assert_sound(
-    bounds: list[QBounds], net: nn.Module, obs: np.ndarray, eps: np.ndarray, p, seed: int
+    bounds: list[QBounds], net: nn.Module, obs: np.ndarray, eps: np.ndarray, p, seed: int,
+    samples: int = 1500, steps: int = 40,
 ) -> None:
     """lower <= Q(s) <= upper for sampled points and PGD extremes of every ball of the batch."""
     dtype = next(net.parameters()).dtype
     for i in range(obs.shape[0]):
-        points = sample_ball(obs[i], eps[i], p, 1500, seed + i)
+        points = sample_ball(obs[i], eps[i], p, samples, seed + i)
         with torch.no_grad():
             values = net(torch.as_tensor(points, dtype=dtype)).double().numpy()
-        lo, hi = pgd_extremes(net, obs[i], eps[i], p, seed + i)
+        lo, hi = pgd_extremes(net, obs[i], eps[i], p, seed + i, steps=steps, restarts=2)
         lo = np.minimum(lo, values.min(0))
         hi = np.maximum(hi, values.max(0))
         tol = 1e-9 * (1 + np.abs(values).max()) if dtype == torch.float64 else 1e-4
@@ -148,32 +162,62 @@ def assert_sound(
 
 
 # --------------------------------------------------------------------------------- soundness
+def make_problem(seed: int, sizes: list[int], batch: int, eps_kind: str, spread: float):
+    """A net, a batch of balls and their ``(B, n)`` radii, reproducible by seed.
+
+    ``spread`` sets the first layer's L_inf half-width to that many times the median ``|z^(1)|``,
+    so a good share of the ReLUs is undecided (what the relaxations are about).
+    """
+    rng = np.random.default_rng(seed)
+    net = random_net(seed, sizes)
+    obs = rng.normal(size=(batch, sizes[0]))
+    shape = {"scalar": (), "vector": (sizes[0],), "batched": (batch, sizes[0])}[eps_kind]
+    eps = rng.uniform(0.2, 1.0, size=shape)
+    if eps_kind != "scalar":
+        eps = eps * (rng.uniform(size=shape) > 0.3)  # some pinned inputs
+    w1 = net[0].weight.detach().numpy()
+    z1 = obs @ w1.T + net[0].bias.detach().numpy()
+    half_width = np.broadcast_to(eps, obs.shape) @ np.abs(w1).T
+    if half_width.max() > 0:
+        eps = eps * spread * np.median(np.abs(z1)) / np.median(half_width[half_width > 0])
+    return net, obs, eps
+
+
 @st.composite
 def bound_problems(draw):
     seed = draw(st.integers(0, 2**31 - 1))
-    n_in = draw(st.integers(1, 5))
-    hidden = draw(st.lists(st.integers(1, 8), min_size=1, max_size=3))
-    n_out = draw(st.integers(1, 4))
-    batch = draw(st.integers(1, 2))
+    sizes = [draw(st.integers(1, 5)), *draw(st.lists(st.integers(1, 8), min_size=1, max_size=3)),
+             draw(st.integers(1, 4))]
+    batch = draw(st.integers(1, 3))
     eps_kind = draw(st.sampled_from(["scalar", "vector", "batched"]))
-    radius = draw(st.sampled_from([0.01, 0.3, 1.0, 3.0]))
-    rng = np.random.default_rng(seed)
-    obs = rng.normal(size=(batch, n_in))
-    eps_shape = {"scalar": (), "vector": (n_in,), "batched": (batch, n_in)}[eps_kind]
-    eps = rng.uniform(0.2, 1.0, size=eps_shape) * radius
-    if eps_kind != "scalar":
-        eps = eps * (rng.uniform(size=eps_shape) > 0.3)  # some exact inputs
-    return random_net(seed, [n_in, *hidden, n_out]), obs, eps, seed
+    spread = draw(st.sampled_from([0.1, 0.5, 1.0, 2.0, 5.0]))
+    return (*make_problem(seed, sizes, batch, eps_kind, spread), seed)
 
 
-@settings(max_examples=30, deadline=None)
-@given(problem=bound_problems(), p=st.sampled_from(P_VALUES))
-def test_bounds_contain_sampled_and_attacked_values(problem, p):
+def test_drawn_balls_leave_many_relus_undecided():
+    """The property tests below exercise the ReLU relaxations, not only linear regions."""
+    undecided = total = 0
+    for seed in range(60):
+        sizes = [4, 8, 8, 3]
+        net, obs, eps = make_problem(seed, sizes, 2, ["scalar", "vector", "batched"][seed % 3],
+                                     [0.1, 0.5, 1.0, 2.0, 5.0][seed % 5])
+        for lo, hi in layer_bounds(net, Ball(obs, eps), "crown")[:-1]:
+            undecided += int(((lo < 0) & (hi > 0)).sum())
+            total += lo.size
+    assert undecided / total > 0.25, undecided / total
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("p", P_VALUES)
+@settings(max_examples=150, deadline=None)
+@given(problem=bound_problems())
+def test_bounds_contain_sampled_and_attacked_values(problem, p, method):
     net, obs, eps, seed = problem
-    bounds = [q_bounds(net, obs, eps, p=p, method=method) for method in METHODS]
-    for b in bounds:
-        assert b.lower.shape == b.upper.shape == (obs.shape[0], net[-1].out_features)
-    assert_sound(bounds, net, obs, np.broadcast_to(eps, obs.shape), p, seed)
+    bounds = q_bounds(net, obs, eps, p=p, method=method)
+    assert bounds.lower.shape == bounds.upper.shape == (obs.shape[0], net[-1].out_features)
+    assert torch.all(bounds.lower <= bounds.upper)
+    assert_sound([bounds], net, obs, np.broadcast_to(eps, obs.shape), p, seed,
+                 samples=300, steps=20)
 
 
 @pytest.mark.parametrize("p", P_VALUES)
@@ -189,43 +233,31 @@ def test_soundness_on_the_paper_sized_network_in_float32(p):
     assert_sound(bounds, net, obs, np.broadcast_to(eps, obs.shape), p, seed=3)
 
 
-@pytest.mark.parametrize("sizes", [[6, 16, 16, 5], [6, 12, 3, 12, 4]])
 @pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("p", P_VALUES)
-def test_large_batches_agree_with_small_ones(method, p, sizes):
-    """Batches above the numpy size limit run in torch (and drop exact inputs): same numbers."""
-    net = random_net(3, sizes)
+def test_large_batches_agree_with_small_ones(method, p):
+    """Large batches drop pinned inputs and reassociate narrow products: same numbers."""
+    net = random_net(3, [6, 12, 3, 12, 4])
     rng = np.random.default_rng(3)
     obs = rng.normal(size=(64, 6))
     eps = rng.uniform(0, 0.5, size=(64, 6)) * (rng.uniform(size=(64, 6)) > 0.4)
-    eps[:, 2] = 0.0  # an input exact for the whole batch
+    eps[:, 2] = 0.0  # an input pinned for the whole batch
     big = q_bounds(net, obs, eps, p=p, method=method)
-    small = [
-        q_bounds(net, obs[i : i + 8], eps[i : i + 8], p=p, method=method) for i in range(0, 64, 8)
-    ]
+    small = [q_bounds(net, obs[i : i + 4], eps[i : i + 4], p=p, method=method)
+             for i in range(0, 64, 4)]
     for name in ("lower", "upper"):
         joined = torch.cat([getattr(b, name) for b in small])
         torch.testing.assert_close(getattr(big, name), joined, rtol=1e-12, atol=1e-12)
 
 
-def test_reused_scratch_buffers_never_leak_into_results():
-    """Large batches write intermediates into per-thread buffers reused by the next call: earlier
-    results must stay untouched, and threads must not share buffers."""
-    from concurrent.futures import ThreadPoolExecutor
-
+def test_threads_share_nothing_mutable():
+    """No scratch state: the same calls give the same numbers from several threads."""
     net = prepare(random_net(8, [5, 16, 16, 16, 3]))
     rng = np.random.default_rng(8)
     inputs = [(rng.normal(size=(48, 5)), rng.uniform(0, 0.4, size=(48, 5))) for _ in range(4)]
-    first = {m: q_bounds(net, *inputs[0], method=m) for m in METHODS}
-    kept = {m: (b.lower.clone(), b.upper.clone()) for m, b in first.items()}
-    for obs, eps in inputs[1:]:
-        for m in METHODS:
-            q_bounds(net, obs, eps, method=m)
-    for m, b in first.items():
-        assert torch.equal(b.lower, kept[m][0]) and torch.equal(b.upper, kept[m][1])
-    sequential = [q_bounds(net, obs, eps).lower for obs, eps in inputs * 3]
+    sequential = [q_bounds(net, obs, eps, method="crown").lower for obs, eps in inputs * 3]
     with ThreadPoolExecutor(max_workers=3) as pool:
-        threaded = list(pool.map(lambda a: q_bounds(net, *a).lower, inputs * 3))
+        threaded = list(pool.map(lambda a: q_bounds(net, *a, method="crown").lower, inputs * 3))
     for one, other in zip(sequential, threaded, strict=True):
         assert torch.equal(one, other)
 
@@ -269,18 +301,16 @@ def _stable_case(seed: int):
 def test_linear_region_bounds_are_exact(seed, p, method):
     net, obs, eps, a, center = _stable_case(seed)
     # precondition: the method's own intermediate bounds show every hidden ReLU stable
-    params = prepare(net).numpy_params
-    q_dual = {1: INF, 2: 2, INF: 1}[p]
-    hidden = _linear_bounds(params, obs[None], eps[None], q_dual, method == "crown")[:-1]
+    hidden = layer_bounds(net, Ball(obs, eps, p), method)[:-1]
     assert all(np.all((lo > 0) | (hi < 0)) for lo, hi in hidden)
-    radius = np.linalg.norm(a * eps, ord=q_dual, axis=1)
+    radius = np.linalg.norm(a * eps, ord={1: INF, 2: 2, INF: 1}[p], axis=1)
     bounds = q_bounds(net, obs, eps, p=p, method=method)
     np.testing.assert_allclose(bounds.lower[0].numpy(), center - radius, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(bounds.upper[0].numpy(), center + radius, rtol=1e-12, atol=1e-12)
 
 
 def test_crown_is_not_always_tighter_than_ibp():
-    """Why the IBP/CROWN ordering is checked statistically (test_bounds_milp), not asserted.
+    """Why no test asserts an ordering of IBP and CROWN (counted in test_bounds_milp).
 
     One neuron z = s + 0.05 on s in [-1, 1]: u = 1.05 > -l = 0.95, so CROWN picks the lower line
     relu(z) >= z, whose minimum -0.95 is below IBP's relu(l) = 0 (the true minimum).
@@ -291,12 +321,11 @@ def test_crown_is_not_always_tighter_than_ibp():
         net[0].bias.fill_(0.05)
         net[2].weight.fill_(1.0)
         net[2].bias.fill_(0.0)
-    crown = q_bounds(net, [0.0], 1.0, method="crown").lower.item()
-    ibp = q_bounds(net, [0.0], 1.0, method="ibp").lower.item()
-    assert crown == pytest.approx(-0.95) and ibp == pytest.approx(0.0)
+    assert q_bounds(net, [0.0], 1.0, method="crown").lower.item() == pytest.approx(-0.95)
+    assert q_bounds(net, [0.0], 1.0, method="ibp").lower.item() == pytest.approx(0.0)
 
 
-@pytest.mark.parametrize("method", ["fast-lin", "crown"])
+@pytest.mark.parametrize("method", METHODS)
 def test_all_actions_at_once_equal_one_action_per_call(method):
     """The paper bounded each action by its own pass; batching them changes nothing."""
     net = random_net(5, [11, 64, 64, 11], dtype=torch.float32)
@@ -314,6 +343,21 @@ def test_all_actions_at_once_equal_one_action_per_call(method):
 
 
 # --------------------------------------------------------------------------------- interface
+def test_techniques_by_name_and_the_default_is_the_papers_fast_lin():
+    assert METHODS == tuple(BOUND_METHODS) == ("ibp", "fast-lin", "crown")
+    assert BOUND_METHODS == {"ibp": ibp, "fast-lin": fast_lin, "crown": crown}
+    net = random_net(2, [3, 6, 6, 2])
+    obs = np.random.default_rng(2).normal(size=(2, 3))
+    ball = Ball(obs, 0.3, INF)
+    default = q_bounds(net, obs, 0.3)
+    for method, technique in BOUND_METHODS.items():
+        by_name = q_bounds(net, obs, 0.3, method=method)
+        direct = technique(net, ball)
+        assert torch.equal(by_name.lower, direct.lower) and torch.equal(by_name.upper, direct.upper)
+    assert torch.equal(default.lower, fast_lin(net, ball).lower)
+    assert not torch.equal(default.lower, crown(net, ball).lower)  # the default is not CROWN
+
+
 def test_accepts_every_network_form_and_array_kind():
     import gymnasium as gym
     from stable_baselines3 import DQN
@@ -347,19 +391,22 @@ def test_eps_forms_agree():
     torch.testing.assert_close(rows.lower[1], rows.upper[1])  # second ball is a point
 
 
-def test_prepare_snapshots_the_weights_and_bounds_are_frozen():
+def test_a_prepared_net_is_a_frozen_snapshot():
     net = random_net(4, [3, 5, 2])
     prepared = prepare(net)
     assert prepare(prepared) is prepared
+    assert prepare(net) is prepared  # cached while the weights are unchanged
     before = q_bounds(prepared, np.zeros(3), 0.1)
     with torch.no_grad():
         net[0].weight.mul_(3.0)
-    after = q_bounds(prepared, np.zeros(3), 0.1)
-    torch.testing.assert_close(before.lower, after.lower)
+    torch.testing.assert_close(q_bounds(prepared, np.zeros(3), 0.1).lower, before.lower)
     assert not torch.allclose(q_bounds(net, np.zeros(3), 0.1).lower, before.lower)
     with pytest.raises(dataclasses.FrozenInstanceError):
         before.lower = before.upper  # type: ignore[misc]
+    with pytest.raises(ValueError, match="read-only"):
+        prepared.W[1][0, 0] = 1.0
     assert prepare(net, dtype=torch.float32).dtype == torch.float32
+    assert prepare(prepared, dtype=torch.float32).dtype == torch.float32
 
 
 def test_unsupported_network_raises_type_error_naming_the_layer():
@@ -375,44 +422,74 @@ _NET = random_net(0, [3, 4, 2])
 
 
 @pytest.mark.parametrize(
-    "obs, eps, p, method, message",
+    "obs, eps, p, method, error, message",
     [
-        ([0.0, np.nan, 0.0], 0.1, INF, "crown", "obs contains NaN or inf"),
-        ([0.0, np.inf, 0.0], 0.1, INF, "ibp", "obs contains NaN or inf"),
-        (np.full((40, 3), np.nan), 0.1, INF, "crown", "obs contains NaN or inf"),
-        ([0.0, 0.0, 0.0], np.nan, INF, "crown", "eps must be finite"),
-        ([0.0, 0.0, 0.0], [0.1, np.inf, 0.1], 2, "crown", "eps contains NaN or inf"),
-        ([0.0, 0.0, 0.0], [0.1, np.nan, 0.1], 1, "fast-lin", "eps contains NaN or inf"),
-        ([0.0, 0.0, 0.0], -0.1, INF, "crown", "eps must be >= 0"),
-        ([0.0, 0.0, 0.0], [0.1, -1e-9, 0.1], INF, "crown", "eps must be >= 0"),
-        (np.zeros((40, 3)), -np.ones((40, 3)), INF, "crown", "eps must be >= 0"),
-        ([0.0, 0.0], 0.1, INF, "crown", "obs must have shape"),
-        (np.zeros((2, 2, 3)), 0.1, INF, "crown", "obs must have shape"),
-        ([0.0, 0.0, 0.0], [0.1, 0.1], INF, "crown", "eps must be a scalar or have shape"),
-        (np.zeros((2, 3)), np.zeros((3, 3)), INF, "crown", "eps must be a scalar or have shape"),
-        (np.zeros((2, 3)), np.zeros((1, 3)), INF, "crown", "eps must be a scalar or have shape"),
-        ([0.0, 0.0, 0.0], 0.1, 3, "crown", "p must be 1, 2 or inf"),
-        ([0.0, 0.0, 0.0], 0.1, 0.5, "crown", "p must be 1, 2 or inf"),
-        ([0.0, 0.0, 0.0], 0.1, "inf", "crown", "p must be 1, 2 or inf"),
-        ([0.0, 0.0, 0.0], 0.1, True, "crown", "p must be 1, 2 or inf"),
-        ([0.0, 0.0, 0.0], 0.1, INF, "CROWN", "unknown method 'CROWN'"),
-        ([0.0, 0.0, 0.0], 0.1, INF, "lp", "unknown method 'lp'"),
+        ([0.0, np.nan, 0.0], 0.1, INF, "crown", ValueError, "center .* NaN or inf"),
+        ([0.0, np.inf, 0.0], 0.1, INF, "ibp", ValueError, "center .* NaN or inf"),
+        (np.full((40, 3), np.nan), 0.1, INF, "crown", ValueError, "center .* NaN or inf"),
+        ([0.0, 0.0, 0.0], np.nan, INF, "crown", ValueError, "eps contains NaN or inf"),
+        ([0.0, 0.0, 0.0], [0.1, np.inf, 0.1], 2, "crown", ValueError, "eps contains NaN or inf"),
+        ([0.0, 0.0, 0.0], [0.1, np.nan, 0.1], 1, "fast-lin", ValueError, "eps contains NaN"),
+        ([0.0, 0.0, 0.0], -0.1, INF, "crown", ValueError, "eps must be >= 0"),
+        ([0.0, 0.0, 0.0], [0.1, -1e-9, 0.1], INF, "crown", ValueError, "eps must be >= 0"),
+        (np.zeros((40, 3)), -np.ones((40, 3)), INF, "crown", ValueError, "eps must be >= 0"),
+        ([0.0, 0.0], 0.1, INF, "crown", ValueError, "2 dimensions but the network 3 inputs"),
+        (np.zeros((2, 2, 3)), 0.1, INF, "crown", ValueError, "center must have shape"),
+        ([0.0, 0.0, 0.0], [0.1, 0.1], INF, "crown", ValueError, "eps must be a scalar or"),
+        (np.zeros((2, 3)), np.zeros((3, 3)), INF, "crown", ValueError, "eps must be a scalar"),
+        ([0.0, 0.0, 0.0], "0.1", INF, "fast-lin", TypeError, "eps must be a number"),
+        (["0", "0", "0"], 0.1, INF, "fast-lin", TypeError, "center must contain real numbers"),
+        ([0.0, 0.0, 0.0], 0.1, 3, "crown", ValueError, "p must be 1, 2 or inf"),
+        ([0.0, 0.0, 0.0], 0.1, 0.5, "crown", ValueError, "p must be 1, 2 or inf"),
+        ([0.0, 0.0, 0.0], 0.1, "inf", "crown", TypeError, "p must be 1, 2 or inf"),
+        ([0.0, 0.0, 0.0], 0.1, True, "crown", TypeError, "p must be 1, 2 or inf"),
+        ([0.0, 0.0, 0.0], 0.1, INF, "CROWN", ValueError, "unknown method 'CROWN'; expected one "
+         r"of \('ibp', 'fast-lin', 'crown'\)"),
+        ([0.0, 0.0, 0.0], 0.1, INF, "lp", ValueError, "unknown method 'lp'"),
     ],
 )
-def test_bad_input_raises_value_error_saying_which(obs, eps, p, method, message):
-    with pytest.raises(ValueError, match=message):
+def test_bad_input_raises_saying_which(obs, eps, p, method, error, message):
+    with pytest.raises(error, match=message):
         q_bounds(_NET, obs, eps, p=p, method=method)
 
 
+@pytest.mark.parametrize("technique", list(BOUND_METHODS.values()))
+def test_techniques_take_a_ball_only(technique):
+    with pytest.raises(TypeError, match="expected a carrl.ball.Ball"):
+        technique(_NET, (np.zeros(3), 0.1))
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+@pytest.mark.parametrize("where", ["weight", "bias"])
+@pytest.mark.parametrize("method", METHODS)
+def test_non_finite_weights_raise_naming_the_layer(bad, where, method):
+    """Never NaN bounds (CARRL's argmax would then pick action 0)."""
+    net = random_net(1, [3, 5, 5, 2])
+    with torch.no_grad():
+        getattr(net[2], where)[1] = bad
+    with pytest.raises(ValueError, match=rf"layer 2 \(Linear\(in_features=5.*{where}.*NaN or inf"):
+        q_bounds(net, np.zeros(3), 0.1, method=method)
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # numpy's overflow warnings come first
+@pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize(
-    "obs, eps, p, message",
-    [
-        ([0.0, 0.0, 0.0], 0.1, 2, "p in {1, inf}"),
-        ([0.0, np.nan, 0.0], 0.1, INF, "obs contains NaN or inf"),
-        ([0.0, 0.0, 0.0], -0.1, 1, "eps must be >= 0"),
-        ([0.0, 0.0, 0.0], 0.1, 7, "p must be 1, 2 or inf"),
-    ],
+    "dtype, eps",
+    [(torch.float32, 1e38), (torch.float32, 3e38), (torch.float32, 1e300), (torch.float64, 1e308)],
 )
-def test_exact_q_lower_validates_too(obs, eps, p, message):
-    with pytest.raises(ValueError, match=message):
-        exact_q_lower(_NET, obs, eps, p=p)
+def test_eps_too_large_for_the_arithmetic_raises_instead_of_nan(method, dtype, eps):
+    net = random_net(1, [3, 5, 5, 2], dtype=dtype)
+    with pytest.raises(ValueError, match="overflowed to inf or NaN"):
+        q_bounds(net, np.zeros(3), eps, method=method)
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("dtype, eps", [(torch.float32, 1e36), (torch.float64, 1e300)])
+def test_huge_eps_that_fits_gives_finite_bounds_not_an_error(method, dtype, eps):
+    net = random_net(1, [3, 5, 5, 2], dtype=dtype)
+    bounds = q_bounds(net, np.zeros(3), eps, method=method)
+    with torch.no_grad():
+        q = net(torch.zeros(1, 3, dtype=dtype))
+    assert torch.isfinite(bounds.lower).all() and torch.isfinite(bounds.upper).all()
+    assert torch.all(bounds.lower <= q) and torch.all(q <= bounds.upper)
+    assert bounds.lower.min() < -eps / 10  # the ball is huge: so are the bounds

@@ -1,4 +1,4 @@
-"""carrl.bounds.exact_q_lower (big-M MILP) and the tightness of the relaxations against it."""
+"""carrl.exact (big-M MILP): exact minima and maxima, and the relaxations bracketing them."""
 
 from __future__ import annotations
 
@@ -9,43 +9,38 @@ import pytest
 import torch
 from test_bounds import _stable_case, pgd_extremes, random_net, sample_ball
 
-from carrl.bounds import _linear_bounds, _milp_minimum, exact_q_lower, prepare, q_bounds
+from carrl.ball import Ball
+from carrl.bounds import BOUND_METHODS
+from carrl.exact import exact_extremes, exact_q_bounds
 
 INF = math.inf
 
 
 @pytest.mark.parametrize("p", [1, INF])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_exact_minimum_is_attained_and_below_every_sample(p, seed):
-    """The MILP value is reached by its own minimiser (so it is not too low) and no sampled or
-    attacked point goes below it (the presolve bug in REFERENCE.md returned a value too high)."""
+def test_exact_extremes_are_attained_and_beyond_every_sample(p, seed):
+    """Each extreme is reached by its own point of the ball (so it is not too far out), and no
+    sampled or attacked point goes beyond it (so it is not too close in; a presolve bug of
+    HiGHS once returned a minimum above a sampled value)."""
     net = random_net(seed, [3, 8, 8, 2])
     rng = np.random.default_rng(seed)
     obs = rng.normal(size=3)
     eps = np.array([0.6, 0.0, 0.9]) if seed else np.array([0.5, 0.5, 0.5])
-    exact = exact_q_lower(net, obs, eps, p=p)[0]
+    ball = Ball(obs, eps, p)
+    ex = exact_extremes(net, ball)
+    lower, upper = ex.bounds.lower[0].numpy(), ex.bounds.upper[0].numpy()
+    assert ex.bounds.lower.dtype == torch.float64
     points = sample_ball(obs, eps, p, 4000, seed)
     with torch.no_grad():
-        sampled = net(torch.as_tensor(points)).numpy().min(0)
-    attacked, _ = pgd_extremes(net, obs, eps, p, seed)
-    assert np.all(exact <= np.minimum(sampled, attacked) + 1e-7)
-    crown = q_bounds(net, obs, eps, p=p, method="crown").lower[0].numpy()
-    assert np.all(crown <= exact + 1e-7)
-    # the minimiser: inside the ball, and the network really takes the MILP value there
-    params = prepare(net).numpy_params
-    q_dual = {1: INF, INF: 1.0}[p]
-    layers = _linear_bounds(params, obs[None], eps[None], q_dual, True)[:-1]
-    hidden = [(lo[0], hi[0]) for lo, hi in layers]
-    for action in range(2):
-        value, s = _milp_minimum(params, obs, eps, p == 1, hidden, action)
-        moving = eps > 0
-        y = (s[moving] - obs[moving]) / eps[moving]
-        assert np.linalg.norm(y, ord=p) <= 1 + 1e-6
-        np.testing.assert_allclose(s[~moving], obs[~moving], atol=1e-9)
+        values = net(torch.as_tensor(points)).numpy()
+    low, high = pgd_extremes(net, obs, eps, p, seed)
+    assert np.all(lower <= np.minimum(values.min(0), low) + 1e-7)
+    assert np.all(upper >= np.maximum(values.max(0), high) - 1e-7)
+    for points, values in ((ex.argmin[0], lower), (ex.argmax[0], upper)):
+        assert ball.contains(points[None, 0]).all() and ball.contains(points[None, 1]).all()
         with torch.no_grad():
-            q_at_s = net(torch.as_tensor(s)[None])[0, action].item()
-        assert q_at_s == pytest.approx(value, abs=1e-6)
-        assert value == pytest.approx(exact[action], abs=1e-9)
+            q = net(torch.as_tensor(points)).numpy()  # row a: the point for action a
+        np.testing.assert_allclose(np.diag(q), values, atol=1e-6)
 
 
 @pytest.mark.parametrize("p", [1, INF])
@@ -53,7 +48,9 @@ def test_exact_minimum_is_attained_and_below_every_sample(p, seed):
 def test_exact_equals_the_affine_form_where_no_relu_switches(p, seed):
     net, obs, eps, a, center = _stable_case(seed)
     radius = np.linalg.norm(a * eps, ord={1: INF, INF: 1}[p], axis=1)
-    np.testing.assert_allclose(exact_q_lower(net, obs, eps, p=p)[0], center - radius, atol=1e-7)
+    exact = exact_q_bounds(net, Ball(obs, eps, p))
+    np.testing.assert_allclose(exact.lower[0].numpy(), center - radius, atol=1e-7)
+    np.testing.assert_allclose(exact.upper[0].numpy(), center + radius, atol=1e-7)
 
 
 def test_exact_with_zero_eps_and_batches():
@@ -61,39 +58,74 @@ def test_exact_with_zero_eps_and_batches():
     obs = np.random.default_rng(4).normal(size=(3, 3))
     with torch.no_grad():
         q = net(torch.as_tensor(obs)).numpy()
-    np.testing.assert_allclose(exact_q_lower(net, obs, 0.0), q, atol=1e-7)
+    point = exact_q_bounds(net, Ball(obs, 0.0))
+    np.testing.assert_allclose(point.lower.numpy(), q, atol=1e-7)
+    np.testing.assert_allclose(point.upper.numpy(), q, atol=1e-7)
     eps = np.array([[0.1, 0.2, 0.0], [0.0, 0.0, 0.0], [0.3, 0.3, 0.3]])
-    exact = exact_q_lower(net, obs, eps, p=1)
-    assert exact.shape == (3, 2)
-    np.testing.assert_allclose(exact[1], q[1], atol=1e-7)
+    exact = exact_q_bounds(net, Ball(obs, eps, 1))
+    assert exact.lower.shape == exact.upper.shape == (3, 2)
+    np.testing.assert_allclose(exact.lower[1].numpy(), q[1], atol=1e-7)
+    assert np.all(exact.lower.numpy() <= q + 1e-9) and np.all(q <= exact.upper.numpy() + 1e-9)
 
 
-def test_tightness_ordering_against_the_exact_minimum(record_property):
-    """ibp <= crown <= exact and fast-lin <= exact on seeded random nets; CROWN vs Fast-Lin counted.
-
-    IBP <= CROWN is not a theorem (see test_crown_is_not_always_tighter_than_ibp) but holds on
-    every one of these balls; CROWN beats Fast-Lin on most entries, not all.
-    """
-    crown_better = fastlin_better = total = 0
-    for sizes in ([4, 12, 12, 3], [6, 24, 24, 4]):
+def test_relaxations_bracket_the_exact_extremes(record_property):
+    """Every method's lower bound is <= the exact minimum and its upper bound >= the exact
+    maximum. Which relaxation is tighter is not a theorem (IBP can beat CROWN, see
+    test_bounds.py): it is counted and reported, and so is the combination that is sound by
+    construction, max(IBP, CROWN) as a lower bound."""
+    counts = dict.fromkeys(["ibp>crown", "crown>ibp", "crown>fast-lin", "fast-lin>crown"], 0)
+    total = 0
+    for sizes in ([4, 12, 12, 3], [5, 16, 16, 4], [4, 10, 10, 10, 3]):
         for p in (1, INF):
-            for seed in range(4):
+            for seed in range(3):
                 net = random_net(seed, sizes)
                 rng = np.random.default_rng(seed)
-                obs = rng.normal(size=(2, sizes[0]))
-                eps = rng.uniform(0.06, 0.3, size=(2, sizes[0]))
-                exact = exact_q_lower(net, obs, eps, p=p)
-                low = {m: q_bounds(net, obs, eps, p=p, method=m).lower.numpy() for m in
-                       ("ibp", "fast-lin", "crown")}
-                tol = 1e-7 * (1 + np.abs(exact).max())
-                assert np.all(low["ibp"] <= low["crown"] + 1e-12)
-                assert np.all(low["crown"] <= exact + tol)
-                assert np.all(low["fast-lin"] <= exact + tol)
-                assert np.all(low["ibp"] <= exact + tol)
-                crown_better += int((low["crown"] > low["fast-lin"] + 1e-12).sum())
-                fastlin_better += int((low["fast-lin"] > low["crown"] + 1e-12).sum())
-                total += exact.size
-    record_property("crown_beats_fastlin", f"{crown_better}/{total}")
-    record_property("fastlin_beats_crown", f"{fastlin_better}/{total}")
-    print(f"CROWN tighter than Fast-Lin on {crown_better}/{total}, looser on {fastlin_better}")
-    assert crown_better > fastlin_better
+                ball = Ball(rng.normal(size=(2, sizes[0])),
+                            rng.uniform(0.06, 0.3, size=(2, sizes[0])), p)
+                exact = exact_q_bounds(net, ball)
+                lo_x, hi_x = exact.lower.numpy(), exact.upper.numpy()
+                tol = 1e-7 * (1 + np.abs(lo_x).max() + np.abs(hi_x).max())
+                low, high = {}, {}
+                for method, technique in BOUND_METHODS.items():
+                    b = technique(net, ball)
+                    low[method], high[method] = b.lower.numpy(), b.upper.numpy()
+                    assert np.all(low[method] <= lo_x + tol), method
+                    assert np.all(high[method] >= hi_x - tol), method
+                assert np.all(np.maximum(low["ibp"], low["crown"]) <= lo_x + tol)
+                for a, b in (("ibp", "crown"), ("crown", "ibp"), ("crown", "fast-lin"),
+                             ("fast-lin", "crown")):
+                    counts[f"{a}>{b}"] += int((low[a] > low[b] + 1e-12).sum())
+                total += lo_x.size
+    for key, value in counts.items():
+        record_property(key, f"{value}/{total}")
+    print(f"lower bounds tighter, out of {total}: {counts}")
+
+
+@pytest.mark.parametrize("p", [1, INF])
+def test_exact_on_the_paper_input_ball_shape(p):
+    """Only the other agent's position moves (a pinned majority of inputs), float32 weights."""
+    net = random_net(2, [11, 16, 16, 11], dtype=torch.float32)
+    obs = np.random.default_rng(2).normal(size=11)
+    eps = np.zeros(11)
+    eps[[4, 5]] = 0.3
+    ball = Ball(obs, eps, p)
+    exact = exact_q_bounds(net, ball)
+    for technique in BOUND_METHODS.values():
+        b = technique(net, ball)
+        assert torch.all(b.lower.double() <= exact.lower + 1e-4)
+        assert torch.all(b.upper.double() >= exact.upper - 1e-4)
+
+
+def test_exact_output_is_silenced_and_inputs_validated(capfd):
+    net = random_net(0, [3, 4, 2])
+    exact_q_bounds(net, Ball(np.zeros(3), 0.2))
+    captured = capfd.readouterr()
+    assert captured.out == "" and captured.err == ""
+    with pytest.raises(ValueError, match="p in {1, inf}"):
+        exact_q_bounds(net, Ball(np.zeros(3), 0.1, 2))
+    with pytest.raises(TypeError, match="expected a carrl.ball.Ball"):
+        exact_q_bounds(net, np.zeros(3))
+    with torch.no_grad():
+        net[0].weight[0, 0] = math.nan
+    with pytest.raises(ValueError, match="layer 0 .* NaN or inf"):
+        exact_q_bounds(net, Ball(np.zeros(3), 0.1))
