@@ -503,18 +503,20 @@ def _back_substitute(
     lower-bounds the rows ``[W^(k); -W^(k)]`` and negates the second half.
     """
     shared = lower_slope is _fast_lin_slope
+    # A^(k) = 1: the rows of W^(k) are the coefficients of a^(k-1), b^(k) the constant
     if shared:
         rows = _Rows(net.W[k], net.b[k], net.b[k])
     else:
         rows = _Rows(net.W_both[k], net.b_both[k], None)
-    for j in range(k - 1, 0, -1):
+    for j in range(k - 1, 0, -1):  # A^(j) from A^(j+1) W^(j+1), constant += A^(j)(b^(j) - H^(j))
         relu = relus[j]
         assert relu is not None
-        if j == 1:
+        if j == 1:  # z^(1) = W^(1) s + b^(1): A^(1) b^(1) + A^(0) s_adv = A^(1) z^(1)(s_adv)
             _substitute(rows, relu, x.w1, x.z1)
         else:
             _substitute(rows, relu, net.W[j], net.b[j])
-    norm = _scaled_norm(rows.c, x.eps, x.q)  # ||eps o A^(0)||_q
+    # eq. 9: Q_L = -||eps o A^(0)||_q + [A^(0) s_adv + b^(m) + sum_j A^(j)(b^(j) - H^(j))]
+    norm = _scaled_norm(rows.c, x.eps, x.q)  # rows.c = A^(0) (its moving columns)
     lower = rows.lower_const - norm
     if shared:
         assert rows.upper_const is not None

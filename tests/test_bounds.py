@@ -30,6 +30,7 @@ from carrl.bounds import (
     prepare,
     q_bounds,
 )
+from carrl.defense import CARRLPolicy
 
 INF = math.inf
 P_VALUES = (1, 2, INF)
@@ -209,13 +210,15 @@ def test_drawn_balls_leave_many_relus_undecided():
 
 @pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("p", P_VALUES)
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=200, deadline=None)
 @given(problem=bound_problems())
 def test_bounds_contain_sampled_and_attacked_values(problem, p, method):
     net, obs, eps, seed = problem
     bounds = q_bounds(net, obs, eps, p=p, method=method)
     assert bounds.lower.shape == bounds.upper.shape == (obs.shape[0], net[-1].out_features)
-    assert torch.all(bounds.lower <= bounds.upper)
+    # lower <= upper up to rounding: on a point (eps = 0) CROWN's two sides, computed as lower
+    # bounds of opposite rows, may cross by an ulp
+    assert torch.all(bounds.lower <= bounds.upper + 1e-12 * (1 + bounds.upper.abs()))
     assert_sound([bounds], net, obs, np.broadcast_to(eps, obs.shape), p, seed,
                  samples=300, steps=20)
 
@@ -469,6 +472,8 @@ def test_non_finite_weights_raise_naming_the_layer(bad, where, method):
         getattr(net[2], where)[1] = bad
     with pytest.raises(ValueError, match=rf"layer 2 \(Linear\(in_features=5.*{where}.*NaN or inf"):
         q_bounds(net, np.zeros(3), 0.1, method=method)
+    with pytest.raises(ValueError, match="layer 2"):
+        CARRLPolicy(net, 0.1, method=method)
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")  # numpy's overflow warnings come first
