@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from carrl.ball import Ball, check_p
-from carrl.bounds import METHODS, QBounds, prepare, q_bounds
+from carrl.bounds import BOUND_METHODS, METHODS, QBounds, prepare
 from carrl.networks import q_network
 from carrl.sensing import Sensor
 
@@ -134,8 +134,8 @@ class CARRLPolicy:
             upper = lower.clone()
             if robust.any():
                 idx = torch.as_tensor(np.flatnonzero(robust))
-                b = q_bounds(prepare(self.net), s[idx].numpy(), radius[robust], p=self.p,
-                             method=self.method)
+                ball = Ball(s[idx].numpy(), radius[robust], self.p)  # validated once, here
+                b = BOUND_METHODS[self.method](self.net, ball)
                 lower[idx], upper[idx] = b.lower.to(lower.dtype), b.upper.to(lower.dtype)
         actions = lower.argmax(dim=1)
         certified = certified_actions(actions, lower, upper)

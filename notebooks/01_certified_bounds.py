@@ -53,10 +53,11 @@ from IPython.display import Markdown, display
 from matplotlib.figure import Figure
 
 from carrl.attacks import UniformNoise
-from carrl.bounds import exact_q_lower, q_bounds
+from carrl.ball import Ball
+from carrl.bounds import q_bounds
 from carrl.claims import write_record
 from carrl.envs import ACTIONS, OBS_NAMES, SENSED_POSITION, paper_cases
-from carrl.io import silenced_output
+from carrl.exact import exact_q_bounds
 from carrl.models import load_model
 from carrl.networks import q_network
 from carrl.plots import draw_trajectory, q_bounds_per_action, save_figure
@@ -137,8 +138,7 @@ fig
 nominal_q = traj.q_values[step, episode].astype(np.float64)
 bounds = {method: q_bounds(net, obs, radius, method=method).lower[0].double().numpy()
           for method in ("fast-lin", "crown", "ibp")}
-with silenced_output():  # HiGHS prints its banner straight to the file descriptors
-    bounds["exact (MILP)"] = exact_q_lower(net, obs, radius)[0]
+bounds["exact (MILP)"] = exact_q_bounds(net, Ball(obs, radius)).lower[0].numpy()
 labels = {"fast-lin": "Fast-Lin (paper)", "crown": "CROWN (ours)", "ibp": "IBP (ours)",
           "exact (MILP)": "exact (MILP)"}
 rows = [{"method": "nominal", "action": a, "value": v} for a, v in enumerate(nominal_q)]
