@@ -19,20 +19,23 @@
 # runtime could be reduced by parallelizing the action queries."
 #
 # We measure the same quantities on this machine, on one CPU thread, for the shipped
-# 11-64-64-11 collision-avoidance DQN and real observations: the nominal forward pass; IBP,
-# Fast-Lin and CROWN bounding all 11 actions in one batched pass (what `carrl.bounds.q_bounds`
-# does); CROWN queried once per action, 11 calls, as the paper did; and a whole CARRL decision
-# (`CARRLPolicy.predict`: bounds, argmax and the certified-action flag). Each at batch 1 (one
-# agent deciding) and batch 1024 (a batched evaluation sweep).
+# 11-64-64-11 collision-avoidance DQN and real observations (the paper's test cases): the
+# nominal forward pass; Fast-Lin (the paper's bounds) and, as our extensions, CROWN and IBP,
+# bounding all 11 actions in one batched pass (`carrl.bounds`); Fast-Lin queried once per
+# action, 11 calls, as the paper did; and a whole CARRL decision with Fast-Lin
+# (`CARRLPolicy.predict`: the ball, the bounds, the argmax and the certified-action flag). Each
+# at batch 1 (one agent deciding) and batch 1024 (a batched evaluation sweep). The ball is the
+# sensed-position model's: ε on `p_par, p_orth`, √2 ε on the gap.
 
 # %% tags=["parameters"]
-mode: str = "full"  # "smoke", "quick" or "full" (the paper's protocol)
-out_dir: str = "book/_generated"  # figures and recordings go here (from the repo root)
-model_name: str = "collision-avoidance"  # a shipped model name or an SB3 .zip path
-eps: float = 0.1  # m, robustness radius on the other agent's observed position
+mode: str = "full"  # "smoke" (seconds), "quick" or "full" (more repetitions)
+out_dir: str = "book/_generated"  # folder for figures/ and records/
+model_name: str = "collision-avoidance"  # a shipped model name or the path of an SB3 .zip
+eps: float = 0.1  # m, CARRL's radius on the other agent's sensed position
 
 # %%
 # %matplotlib inline
+import math
 import platform
 import time
 
@@ -41,23 +44,23 @@ import pandas as pd
 import torch
 from IPython.display import Markdown, display
 
-from carrl.bounds import prepare, q_bounds
-from carrl.defense import CARRLPolicy, eps_vector
-from carrl.envs import OBS_NAMES, OTHER_POSITION, BatchedCollisionAvoidance, test_cases
+from carrl.ball import Ball
+from carrl.bounds import BOUND_METHODS
+from carrl.claims import Claim, Estimate, at_most, claims_table, write_record
+from carrl.defense import CARRLPolicy
+from carrl.envs import SENSED_POSITION, BatchedCollisionAvoidance, paper_cases
 from carrl.models import load_model
 from carrl.networks import linear_relu_layers, q_network
 from carrl.plots import runtime_bars, save_figure
+from carrl.protocol import check_mode
 
-if mode not in ("smoke", "quick", "full"):
-    raise ValueError(f"unknown mode {mode!r}")
+check_mode(mode)
 torch.set_num_threads(1)
 repeats = {"smoke": {1: 5, 1024: 2}, "quick": {1: 300, 1024: 30},
            "full": {1: 2000, 1024: 200}}[mode]
 net = q_network(load_model(model_name)).eval()
-prepared = prepare(net)
-eps_vec = eps_vector(eps, len(OBS_NAMES), OTHER_POSITION)
-policy = CARRLPolicy(net, eps_vec, method="crown")
-cases = test_cases(1024, seed=0, opponent="mixed")
+policy = CARRLPolicy(net, eps, sensor=SENSED_POSITION, method="fast-lin")
+cases = np.concatenate([paper_cases(seed, 205) for seed in range(5)])[:1024]
 observations = BatchedCollisionAvoidance(cases, "mixed").reset()
 
 
@@ -76,7 +79,7 @@ def single_action_net(action: int) -> torch.nn.Sequential:
     return torch.nn.Sequential(*modules)
 
 
-per_action = [prepare(single_action_net(a)) for a in range(prepared.n_outputs)]
+per_action = [single_action_net(a) for a in range(11)]
 
 
 def median_ms(fn, repeats: int) -> float:
@@ -92,20 +95,19 @@ def median_ms(fn, repeats: int) -> float:
 
 
 # %%
+LABELS = {"fast-lin": "Fast-Lin, all actions (paper's bounds)",
+          "crown": "CROWN, all actions (ours)", "ibp": "IBP, all actions (ours)"}
 rows = []
 for batch in (1, 1024):
-    obs = torch.as_tensor(observations[:batch])
     obs_np = observations[:batch]
-    candidates = {
-        "nominal forward": lambda obs=obs: net(obs),
-        "IBP, all actions": lambda obs=obs: q_bounds(prepared, obs, eps_vec, method="ibp"),
-        "Fast-Lin, all actions":
-            lambda obs=obs: q_bounds(prepared, obs, eps_vec, method="fast-lin"),
-        "CROWN, all actions": lambda obs=obs: q_bounds(prepared, obs, eps_vec, method="crown"),
-        "CROWN, 11 queries (paper's way)": lambda obs=obs: [
-            q_bounds(single, obs, eps_vec, method="crown") for single in per_action],
-        "CARRL decision (predict)": lambda obs=obs_np: policy.predict(obs),
-    }
+    obs = torch.as_tensor(obs_np)
+    ball = Ball(obs_np, SENSED_POSITION.radius(obs_np, eps, math.inf))
+    candidates = {"nominal forward": lambda obs=obs: net(obs)}
+    for method, label in LABELS.items():
+        candidates[label] = lambda ball=ball, fn=BOUND_METHODS[method]: fn(net, ball)
+    candidates["Fast-Lin, 11 queries (paper's way)"] = lambda ball=ball: [
+        BOUND_METHODS["fast-lin"](single, ball) for single in per_action]
+    candidates["CARRL decision (predict)"] = lambda obs=obs_np: policy.predict(obs)
     with torch.no_grad():
         for what, fn in candidates.items():
             rows.append({"what": what, "batch": batch, "ms": median_ms(fn, repeats[batch])})
@@ -126,26 +128,50 @@ display(table.round(3))
 
 # %% [markdown]
 # ## Compared with the paper
+#
+# Absolute times depend on the machine (the paper's is not stated); the *ratios* are what
+# travels, so the claims below compare ratios. Rules: the certified pass costs at most the
+# paper's 2x a nominal pass (reproduced; at most 4x: partly); one decision at most the paper's
+# 20x (reproduced; at most 40x: partly); one pass over all actions is faster than the paper's
+# 11 queries (reproduced if at least 5x faster; partly if faster at all).
 
 # %%
 ms = timings.set_index(["what", "batch"])["ms"]
-paper = pd.DataFrame(
-    {
-        "paper (ms)": [1.0, 2.0, 20.0],
-        "ours, batch 1 (ms)": [ms["nominal forward", 1], ms["CROWN, all actions", 1],
-                               ms["CARRL decision (predict)", 1]],
-        "ours, 11 queries (ms)": [np.nan, np.nan, ms["CROWN, 11 queries (paper's way)", 1]],
-    },
-    index=["nominal forward pass", "forward pass with certified bounds", "one CARRL decision"],
-)
-display(paper.round(3))
-speedup = ms["CROWN, 11 queries (paper's way)", 1] / ms["CROWN, all actions", 1]
+pass_ratio = ms[LABELS["fast-lin"], 1] / ms["nominal forward", 1]
+decision_ratio = ms["CARRL decision (predict)", 1] / ms["nominal forward", 1]
+queries_ratio = ms["Fast-Lin, 11 queries (paper's way)", 1] / ms[LABELS["fast-lin"], 1]
+comparison = pd.DataFrame(
+    {"paper (ms)": [1.0, 2.0, 20.0],
+     "ours, batch 1 (ms)": [ms["nominal forward", 1], ms[LABELS["fast-lin"], 1],
+                            ms["CARRL decision (predict)", 1]],
+     "paper: x nominal": [1.0, 2.0, 20.0],
+     "ours: x nominal": [1.0, pass_ratio, decision_ratio]},
+    index=["nominal forward pass", "forward pass with certified bounds (Fast-Lin)",
+           "one CARRL decision"])
+display(comparison.round(3))
+claims = [
+    Claim.judged("Sec. 4 runtime", "One forward pass with certified bounds took ~2ms, which "
+                 "compares to a forward pass of our nominal DQN of ~1ms",
+                 f"{pass_ratio:.1f}x nominal", at_most(Estimate.exact(pass_ratio), 2.0, 4.0, "x"),
+                 "Fast-Lin pass / nominal pass, batch 1"),
+    Claim.judged("Sec. 4 runtime", "querying the policy took ~20ms",
+                 f"{decision_ratio:.1f}x nominal",
+                 at_most(Estimate.exact(decision_ratio), 20.0, 40.0, "x"),
+                 "CARRL decision / nominal pass, batch 1"),
+    Claim.judged("Sec. 4 runtime", "The runtime could be reduced by parallelizing the action "
+                 "queries", f"{queries_ratio:.1f}x faster",
+                 at_most(Estimate.exact(1.0 / queries_ratio), 0.2, 1.0),
+                 "time of one pass over all actions / time of 11 queries, batch 1"),
+]
+display(claims_table(claims))
 display(Markdown(
     f"Measured in this run on {platform.processor() or platform.machine()}, one torch thread, "
     f"{mode} mode ({repeats[1]} repetitions at batch 1). Bounding all 11 actions in one pass "
-    f"instead of 11 separate queries is **{speedup:.1f}x** faster at batch 1, the "
+    f"instead of 11 separate queries is **{queries_ratio:.1f}x** faster at batch 1, the "
     f"parallelisation the paper suggested; a whole CARRL decision costs "
-    f"**{ms['CARRL decision (predict)', 1] / ms['nominal forward', 1]:.1f}x** a nominal forward "
-    f"pass (paper: ~20x). At batch 1024, a certified decision costs "
-    f"**{1e3 * ms['CARRL decision (predict)', 1024] / 1024:.1f} us** per observation. "
-    f"Absolute numbers depend on the machine; the ratios are the comparison that travels."))
+    f"**{decision_ratio:.1f}x** a nominal forward pass (paper: ~20x). At batch 1024, a "
+    f"certified decision costs **{1e3 * ms['CARRL decision (predict)', 1024] / 1024:.1f} us** "
+    "per observation."))
+write_record(out_dir, "07_runtime", {
+    "timings": timings, "pass_ratio": pass_ratio, "decision_ratio": decision_ratio,
+    "queries_ratio": queries_ratio}, claims)

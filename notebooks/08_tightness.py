@@ -13,25 +13,29 @@
 # %% [markdown]
 # # How tight are the certified bounds?
 #
-# *Beyond the paper.* CARRL acts on a lower bound of each Q-value over the ε-box; a loose bound
+# *Beyond the paper.* CARRL acts on a lower bound of each Q-value over the ball; a loose bound
 # makes the agent more conservative than the ball itself justifies. The paper relies on
 # Fast-Lin, whose bounds its authors report to lie within about 10 % (at most 35 %) of LP-based
-# bounds. Here we measure, on states from real episodes of the shipped DQN, how far below the
-# *exact* minimum (a mixed-integer program, `carrl.exact.exact_q_bounds`) each relaxation's
-# lower bound lies, as ε grows: interval bound propagation (IBP), Fast-Lin and CROWN.
+# bounds. Here we measure, on states from real episodes of the shipped DQN (the paper's test
+# cases), how far each relaxation's bounds lie from the *exact* extremes (a mixed-integer
+# program, `carrl.exact.exact_q_bounds`, minimum and maximum of every Q-value over the ball) as
+# ε grows: Fast-Lin (the paper's), and as our extensions CROWN and interval bound propagation
+# (IBP). The ball is the sensed-position model's (ε on `p_par, p_orth`, √2 ε on the gap).
 #
-# Two measures per state, action and ε: the absolute gap `exact - lower` (Q units), and the
-# relative gap `(exact - lower) / (Q(s) - exact)`: how much further than the true worst case
-# the bound drops below the nominal value Q(s) (0 = exact; 0.1 = "within 10 %").
+# Two measures per state, action, side and ε: the absolute gap (`exact min - lower`, or
+# `upper - exact max`, in Q units), and the relative gap: the absolute one divided by the true
+# swing (`Q(s) - exact min`, or `exact max - Q(s)`): 0 = exact; 0.1 = "within 10 %". The
+# exact program is a stricter reference than an LP relaxation.
 
 # %% tags=["parameters"]
-mode: str = "full"  # "smoke", "quick" or "full" (the paper's protocol)
-out_dir: str = "book/_generated"  # figures and recordings go here (from the repo root)
-model_name: str = "collision-avoidance"  # a shipped model name or an SB3 .zip path
-seed: int = 0  # seed of the test cases and of the states drawn from them
+mode: str = "full"  # "smoke" (seconds), "quick" (a minute) or "full" (a few minutes)
+out_dir: str = "book/_generated"  # folder for figures/ and records/
+model_name: str = "collision-avoidance"  # a shipped model name or the path of an SB3 .zip
+seed: int = 0  # the paper's seed file (0-4) of the episodes the states come from
 
 # %%
 # %matplotlib inline
+import math
 import time
 
 import numpy as np
@@ -40,33 +44,33 @@ import torch
 from IPython.display import Markdown, display
 
 from carrl.ball import Ball
-from carrl.bounds import prepare, q_bounds
-from carrl.defense import eps_vector
-from carrl.envs import OBS_NAMES, OTHER_POSITION, test_cases
-from carrl.evaluate import rollout
+from carrl.bounds import BOUND_METHODS
+from carrl.claims import Claim, Estimate, at_most, claims_table, write_record
+from carrl.envs import SENSED_POSITION, paper_cases
 from carrl.exact import exact_q_bounds
 from carrl.models import load_model
 from carrl.networks import q_network
 from carrl.plots import bound_tightness, save_figure
+from carrl.protocol import check_mode
+from carrl.rollouts import rollout
 
-if mode not in ("smoke", "quick", "full"):
-    raise ValueError(f"unknown mode {mode!r}")
+check_mode(mode)
 torch.set_num_threads(1)
-n_states = {"smoke": 1, "quick": 6, "full": 40}[mode]
-eps_values = {"smoke": [0.1], "quick": [0.02, 0.05, 0.1, 0.2, 0.4],
-              "full": [0.01, 0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.6]}[mode]
-model = load_model(model_name)
-net = q_network(model)
-prepared = prepare(net)
+n_states = {"smoke": 1, "quick": 4, "full": 10}[mode]
+eps_values = {"smoke": [0.1], "quick": [0.05, 0.1, 0.2],
+              "full": [0.02, 0.05, 0.1, 0.2, 0.3]}[mode]
+net = q_network(load_model(model_name))
+METHODS = {"fast-lin": "Fast-Lin (paper)", "crown": "CROWN (ours)", "ibp": "IBP (ours)"}
 
 # %% [markdown]
 # ## States from real episodes
 #
-# The nominal DQN drives 20 test cases (seed `seed`, mixed opponents); we draw `n_states`
-# decisions taken within 2 m (surface gap) of the other agent, where the bounds matter.
+# The nominal DQN drives the first 20 cases of the paper's seed file `seed` (opponents cycling
+# by case index); we draw `n_states` decisions taken within 2 m (surface gap) of the other agent,
+# where the bounds matter.
 
 # %%
-traj = rollout(model, test_cases(20, seed=seed, opponent="mixed"), "mixed", seed=seed)
+traj = rollout(net, paper_cases(seed, 20), "mixed")
 t_idx, e_idx = np.nonzero(traj.active & (traj.true_obs[..., 10] < 2.0))
 pick = np.random.default_rng(seed).choice(len(t_idx), size=min(n_states, len(t_idx)),
                                           replace=False)
@@ -75,53 +79,80 @@ display(Markdown(f"{len(states)} states from {len(np.unique(e_idx[pick]))} episo
                  f"surface gaps {[round(float(g), 2) for g in states[:, 10]]} m."))
 
 # %%
-rows, timing = [], {"exact (MILP)": 0.0, "crown": 0.0, "fast-lin": 0.0, "ibp": 0.0}
+rows, timing = [], dict.fromkeys(["exact (MILP)", *METHODS], 0.0)
 with torch.no_grad():
-    nominal = net(torch.as_tensor(states)).numpy()
+    nominal = net(torch.as_tensor(states)).double().numpy()
 for eps in eps_values:
-    eps_vec = eps_vector(eps, len(OBS_NAMES), OTHER_POSITION)
+    ball = Ball(states, SENSED_POSITION.radius(states, eps, math.inf))
     start = time.perf_counter()
-    exact = exact_q_bounds(prepared, Ball(states, eps_vec)).lower.numpy()
+    exact = exact_q_bounds(net, ball)
     timing["exact (MILP)"] += time.perf_counter() - start
-    drop = nominal - exact
-    for method in ("ibp", "fast-lin", "crown"):
+    lo_x, hi_x = exact.lower.numpy(), exact.upper.numpy()
+    for method, label in METHODS.items():
         start = time.perf_counter()
-        lower = q_bounds(prepared, states, eps_vec, method=method).lower.numpy()
+        bounds = BOUND_METHODS[method](net, ball)
         timing[method] += time.perf_counter() - start
-        gap = exact - lower
-        for s, a in np.ndindex(gap.shape):
-            rows.append({"eps": eps, "method": method, "state": s, "action": a,
-                         "gap": max(gap[s, a], 1e-7),  # floor for the log scale
-                         "relative_gap": max(gap[s, a], 1e-7) / drop[s, a]
-                         if drop[s, a] > 1e-6 else np.nan})
+        for side, gap, swing in (
+                ("lower", lo_x - bounds.lower.double().numpy(), nominal - lo_x),
+                ("upper", bounds.upper.double().numpy() - hi_x, hi_x - nominal)):
+            for s, a in np.ndindex(gap.shape):
+                rows.append({"eps": eps, "method": label, "side": side, "state": s, "action": a,
+                             "gap": max(gap[s, a], 1e-7),  # a floor for the log scale
+                             "relative_gap": max(gap[s, a], 1e-7) / swing[s, a]
+                             if swing[s, a] > 1e-6 else np.nan})
 gaps = pd.DataFrame(rows)
-assert (gaps["gap"] >= -1e-5).all(), "a relaxation's bound lies above the exact minimum"
-fig = bound_tightness(gaps.dropna())
+worst = float(gaps["gap"].min())
+if worst < -1e-5:
+    raise AssertionError(f"a relaxation's bound lies inside the exact extremes by {-worst}")
+fig = bound_tightness(gaps[gaps["side"] == "lower"].dropna())
 save_figure(fig, out_dir, "08_tightness")
 fig
 
+# %% [markdown]
+# Lower bounds (what CARRL acts on) above; the table has both sides: the median relative gap
+# and the share of (state, action) pairs within 10 % of the exact value, per method and ε.
+
 # %%
-summary = gaps.groupby(["method", "eps"]).agg(
-    mean_gap=("gap", "mean"), median_relative_gap=("relative_gap", "median"),
-    within_10pct=("relative_gap", lambda x: float(np.mean(x.dropna() <= 0.1))),
-).unstack("method")
-display(summary.round(3))
+summary = gaps.dropna().groupby(["side", "method", "eps"]).agg(
+    median_relative_gap=("relative_gap", "median"),
+    within_10pct=("relative_gap", lambda x: float(np.mean(x <= 0.1))),
+    mean_gap=("gap", "mean")).reset_index()
+display(summary.pivot_table(index=["side", "eps"], columns="method",
+                            values=["median_relative_gap", "within_10pct"]).round(3))
 
 # %% [markdown]
-# ## What it costs
+# ## The paper's figure for Fast-Lin, and what it costs
+#
+# Rule: Fast-Lin's median relative gap of the lower bound over all states, actions and ε at
+# most 10 % (reproduced), at most 35 % (partly), more: not reproduced, with a bootstrap 95 %
+# interval over the (state, action, ε) cases. Note the reference: the exact extremes, not an LP
+# relaxation, so our gaps can only be larger than the paper's.
 
 # %%
+lower = gaps[(gaps["side"] == "lower")].dropna()
+fast = lower[lower["method"] == METHODS["fast-lin"]]["relative_gap"].to_numpy()
+rng = np.random.default_rng(seed)
+boot = np.median(fast[rng.integers(0, len(fast), size=(2000, len(fast)))], axis=1)
+median = Estimate(float(np.median(fast)), *map(float, np.percentile(boot, [2.5, 97.5])))
+crown = lower[lower["method"] == METHODS["crown"]].set_index(["eps", "state", "action"])
+fl = lower[lower["method"] == METHODS["fast-lin"]].set_index(["eps", "state", "action"])
+tighter = int((crown["gap"] < fl.loc[crown.index, "gap"] - 1e-9).sum())
+looser = int((crown["gap"] > fl.loc[crown.index, "gap"] + 1e-9).sum())
+claims = [Claim.judged(
+    "Sec. 2 (Fast-Lin)", "its bound has been shown to be within 10% error of the true bound",
+    f"median {100 * median.mean:.1f} % [{100 * median.lo:.1f}, {100 * median.hi:.1f}]",
+    at_most(median, 0.10, 0.35), "Fast-Lin's median relative gap of the lower bound")]
+display(claims_table(claims))
 n_bounds = len(states) * len(eps_values)
-cost = pd.Series({k: 1e3 * v / n_bounds for k, v in timing.items()},
-                 name="ms per state (all 11 actions)")
+cost = pd.Series({("exact (MILP)" if k.startswith("exact") else METHODS[k]): 1e3 * v / n_bounds
+                  for k, v in timing.items()}, name="ms per state (all 11 actions)")
 display(cost.to_frame().round(3))
-crown = gaps[gaps["method"] == "crown"]
-fast_lin = gaps[gaps["method"] == "fast-lin"]
 display(Markdown(
-    f"Over all states, actions and ε here, CROWN's lower bound is within 10 % of the exact drop "
-    f"in **{np.mean(crown['relative_gap'].dropna() <= 0.1):.0%}** of the cases, Fast-Lin's in "
-    f"**{np.mean(fast_lin['relative_gap'].dropna() <= 0.1):.0%}** (the paper's cited figure: "
-    f"Fast-Lin within ~10 % of LP-based bounds; the exact minimum is a stricter reference than "
-    f"an LP relaxation). The MILP costs "
-    f"**{cost['exact (MILP)'] / cost['crown']:.0f}x** CROWN's time per state: fine for "
-    f"measuring, far too slow to act on every step."))
+    f"CROWN's lower bound is tighter than Fast-Lin's in **{tighter}** of {len(crown)} cases and "
+    f"looser in **{looser}** (ours). The exact program costs "
+    f"**{cost['exact (MILP)'] / cost[METHODS['fast-lin']]:.0f}x** Fast-Lin's time per state "
+    "(minimum and maximum): fine for measuring, far too slow to act on every step."))
+write_record(out_dir, "08_tightness", {
+    "summary": summary.fillna(-1.0), "fast_lin_median_relative_gap": median.mean,
+    "crown_tighter": tighter, "crown_looser": looser, "n_cases": len(crown),
+    "ms_per_state": cost.to_dict(), "worst_gap": worst}, claims)

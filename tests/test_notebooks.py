@@ -191,11 +191,38 @@ def check_05(numbers: dict, claims: list[dict], out: Path) -> None:
         assert (out / "recordings" / name).stat().st_size > 1000
 
 
+def check_07(numbers: dict, claims: list[dict], out: Path) -> None:
+    timings = numbers["timings"]
+    assert {row["batch"] for row in timings} == {1, 1024}
+    assert len(timings) == 2 * 6 and all(row["ms"] > 0 for row in timings)
+    ms = {(row["what"], row["batch"]): row["ms"] for row in timings}
+    for batch in (1, 1024):  # bounds cost more than the nominal pass they bound
+        assert ms["Fast-Lin, all actions (paper's bounds)", batch] > ms["nominal forward", batch]
+    assert numbers["queries_ratio"] > 1  # one pass over all actions beats 11 queries
+    _check_claims(claims, 3)
+
+
+def check_08(numbers: dict, claims: list[dict], out: Path) -> None:
+    assert numbers["worst_gap"] >= -1e-5  # no relaxation cuts inside the exact extremes
+    summary = numbers["summary"]
+    assert {row["side"] for row in summary} == {"lower", "upper"}
+    assert {row["method"] for row in summary} == {"Fast-Lin (paper)", "CROWN (ours)",
+                                                  "IBP (ours)"}
+    for row in summary:
+        assert row["mean_gap"] > 0 and 0 <= row["within_10pct"] <= 1
+    by = {(row["side"], row["method"]): row["mean_gap"] for row in summary}
+    assert by["lower", "IBP (ours)"] > by["lower", "Fast-Lin (paper)"]  # IBP is the loosest
+    assert numbers["crown_tighter"] + numbers["crown_looser"] <= numbers["n_cases"]
+    _check_claims(claims, 1)
+
+
 RECORD_CHECKS: dict[str, Callable[[dict, list[dict], Path], None]] = {
     "01_certified_bounds": check_01,
     "03_robustness_vs_eps": check_03,
     "04_best_eps_correlation": check_04,
     "05_trajectories": check_05,
+    "07_runtime": check_07,
+    "08_tightness": check_08,
 }
 
 
