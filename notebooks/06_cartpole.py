@@ -18,8 +18,8 @@
 # `U[-0.25, 0.25]` on *all four* observations it dropped to **141**; CARRL with ε = 0.05
 # (on all four observations) recovered **180** under the same noise.
 #
-# We sweep ε for the shipped CartPole DQN without noise and with σ = 0.25, CROWN bounds, the
-# same seeds and noise draws for every ε (common random numbers).
+# We sweep ε for the shipped CartPole DQN without noise and with σ = 0.25, the
+# same seeds and noise draws for every ε (common random numbers), Fast-Lin bounds (the paper's).
 
 # %% tags=["parameters"]
 mode: str = "full"  # "smoke", "quick" or "full" (the paper's protocol)
@@ -33,7 +33,7 @@ import pandas as pd
 import torch
 from IPython.display import Markdown, display
 
-from carrl.evaluate import summarize, sweep
+from carrl.evaluate import SweepConfig, summarize, sweep
 from carrl.plots import metric_vs_eps, save_figure
 
 if mode not in ("smoke", "quick", "full"):
@@ -46,9 +46,9 @@ GRID = {
     "full": {"eps": [0.0, 0.01, 0.02, 0.035, 0.05, 0.075, 0.1, 0.125, 0.15, 0.2],
              "seeds": (0, 1, 2, 3, 4), "episodes": 100},
 }[mode]
-df = sweep(model_name, "CartPole-v1", GRID["eps"], {"none": [0.0], "uniform": [sigma]},
-           seeds=GRID["seeds"], episodes_per_seed=GRID["episodes"], method="crown",
-           progress=False)
+df = sweep(SweepConfig(model_name, "cartpole", eps=GRID["eps"],
+                       perturbations={"none": [0.0], "uniform": [sigma]}, seeds=GRID["seeds"],
+                       episodes=GRID["episodes"], method="fast-lin"), progress=False)
 summary = summarize(df)
 
 # %%
