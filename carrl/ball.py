@@ -1,4 +1,4 @@
-"""The input set of a certified bound: an L_p ball with a per-dimension radius (paper eq. 9).
+"""The input set of a certified bound: an L_p ball with a per-dimension radius (paper eq. 6-10).
 
 ``Ball(center, eps, p)`` is ``{s : ||(s - center) / eps||_p <= 1}`` where only the dimensions with
 ``eps > 0`` move (a zero radius pins its dimension). The paper's contribution (ii) is exactly this
@@ -21,7 +21,7 @@ import torch
 __all__ = ["Ball", "DUAL_NORM", "check_p"]
 
 DUAL_NORM = {1.0: math.inf, 2.0: 2.0, math.inf: 1.0}
-"""``p -> q`` with ``1/p + 1/q = 1``: the norm of the closed form ``-||eps o A||_q`` (eq. 9)."""
+"""``p -> q`` with ``1/p + 1/q = 1``: the norm of the closed form ``-||eps o A||_q`` (eq. 10)."""
 
 
 def check_p(p: Any) -> float:

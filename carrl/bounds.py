@@ -8,13 +8,13 @@ obs, eps, p, method)`` builds the ball and dispatches by name (``BOUND_METHODS``
 In the paper's symbols (Sec. 3, after Weng et al. 2018): an ``m``-layer network computes
 ``z^(k) = W^(k) a^(k-1) + b^(k)`` with ``a^(0) = s`` and ``a^(k) = relu(z^(k))``; ``Q = z^(m)``.
 Layer by layer, the pre-activation bounds ``l^(k) <= z^(k) <= u^(k)`` give each ReLU two lines
-(eq. 7): ``alpha z <= relu(z) <= D (z - l)`` with ``D = u / (u - l)`` on an undecided neuron
+(eq. 2): ``alpha z <= relu(z) <= D (z - l)`` with ``D = u / (u - l)`` on an undecided neuron
 (``l < 0 < u``), 1 on an active one and 0 on an inactive one. Fast-Lin takes ``alpha = D`` (the
 paper's relaxation); CROWN (Zhang et al. 2018, an extension of ours beyond the paper) takes
 ``alpha = 1`` if ``u > -l`` else 0. Back-substitution from a layer down to the input gives
 ``A^(k-1) = A^(k) W^(k) D^(k-1)``, the intercepts
 ``A^(k) (b^(k) - H^(k))`` (``H`` = ``l`` where the upper line was used) and the closed form of
-eq. 9 over the ball, ``Q_L = -||eps o A^(0)||_q + A^(0) s_adv + b^(m) + sum_k A^(k)(b^(k) -
+eq. 10 over the ball, ``Q_L = -||eps o A^(0)||_q + A^(0) s_adv + b^(m) + sum_k A^(k)(b^(k) -
 H^(k))`` with ``1/p + 1/q = 1``. Upper bounds are the lower bounds of the negated rows. IBP
 (interval bound propagation) is exact on the first layer and boxes every later one.
 
@@ -227,7 +227,7 @@ def prepare(net: Any, dtype: torch.dtype | None = None) -> PreparedNet:
 # --------------------------------------------------------------------------------- the ball
 @dataclass(frozen=True, eq=False)
 class _Input:
-    """The ball in the network's dtype, its first layer done (exact: eq. 9 for one layer)."""
+    """The ball in the network's dtype, its first layer done (exact: eq. 10 for one layer)."""
 
     s_adv: np.ndarray  # (B, n_0): the observation, the ball's center
     eps: np.ndarray  # (1 or B, n_moving): the radii of the inputs that move
@@ -338,7 +338,7 @@ def _ibp(net: PreparedNet, x: _Input) -> tuple[np.ndarray, np.ndarray]:
 # --------------------------------------------------------------------------------- linear bounds
 @dataclass(frozen=True, eq=False)
 class _Relu:
-    """One layer's ReLU lines on ``[l, u]`` (eq. 7): ``alpha z <= relu(z) <= D (z - l)``.
+    """One layer's ReLU lines on ``[l, u]`` (eq. 2): ``alpha z <= relu(z) <= D (z - l)``.
 
     Arrays are ``(B, n_k)``. On active neurons ``D = alpha = 1`` and on inactive ones 0, so one
     formula covers all three cases; ``l_neg = min(l, 0)`` is the ``l`` of ``H`` (it is 0 where a
@@ -492,7 +492,7 @@ def _rows_times(c: np.ndarray, right: np.ndarray) -> np.ndarray:
 def _back_substitute(
     net: PreparedNet, x: _Input, relus: list[_Relu | None], k: int, lower_slope: LowerSlope
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Lower and upper bounds of ``z^(k)`` (``(B, n_k)`` each), ``k >= 2``: paper eq. 9.
+    """Lower and upper bounds of ``z^(k)`` (``(B, n_k)`` each), ``k >= 2``: paper eq. 3 and 10.
 
     Starts from ``z^(k) = W^(k) a^(k-1) + b^(k)`` (``A^(k) = 1``) and substitutes the layers
     ``k-1, ..., 1`` (``_substitute``). The last step substitutes ``z^(1) = W^(1) s + b^(1)``
@@ -515,7 +515,7 @@ def _back_substitute(
             _substitute(rows, relu, x.w1, x.z1)
         else:
             _substitute(rows, relu, net.W[j], net.b[j])
-    # eq. 9: Q_L = -||eps o A^(0)||_q + [A^(0) s_adv + b^(m) + sum_j A^(j)(b^(j) - H^(j))]
+    # eq. 10: Q_L = -||eps o A^(0)||_q + [A^(0) s_adv + b^(m) + sum_j A^(j)(b^(j) - H^(j))]
     norm = _scaled_norm(rows.c, x.eps, x.q)  # rows.c = A^(0) (its moving columns)
     lower = rows.lower_const - norm
     if shared:

@@ -1,4 +1,4 @@
-"""The CARRL policy: act on certified lower bounds of the Q-values (paper Sec. 4, eq. 8).
+"""The CARRL policy: act on certified lower bounds of the Q-values (paper Sec. 4, eq. 5).
 
 ``CARRLPolicy`` wraps a trained DQN and picks ``argmax_a Q_L(s_obs, a)``, where ``Q_L`` is the
 certified lower bound of ``Q(s, a)`` over the ball around the observation that must contain the

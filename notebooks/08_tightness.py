@@ -56,9 +56,8 @@ from carrl.rollouts import rollout
 
 check_mode(mode)
 torch.set_num_threads(1)
-n_states = {"smoke": 1, "quick": 4, "full": 10}[mode]
-eps_values = {"smoke": [0.1], "quick": [0.05, 0.1, 0.2],
-              "full": [0.02, 0.05, 0.1, 0.2, 0.3]}[mode]
+n_states = {"smoke": 1, "quick": 4, "full": 8}[mode]
+eps_values = {"smoke": [0.1], "quick": [0.05, 0.1, 0.2], "full": [0.02, 0.05, 0.1, 0.2]}[mode]
 net = q_network(load_model(model_name))
 METHODS = {"fast-lin": "Fast-Lin (paper)", "crown": "CROWN (ours)", "ibp": "IBP (ours)"}
 

@@ -1,6 +1,6 @@
 """The fast kernels equal an independent, per-row implementation of the paper's formulas.
 
-The reference below is written from the paper (Sec. 3, eq. 7-9 and the D, H definitions) and the
+The reference below is written from the paper (Sec. 3, eqs. 2-3, the D, H definitions and eqs. 6-10) and the
 CROWN and IBP definitions, in float64 with plain loops over neurons and rows, sharing nothing
 with ``carrl.bounds`` but the weights: the active/inactive/undecided cases spelled out, the line
 chosen per coefficient sign, ``A^(k-1) = A^(k) W^(k) D^(k-1)`` row by row, the intercepts
@@ -113,7 +113,7 @@ def row_lower_bound(layers, bounds, k, row, const, s_adv, eps, p, method):
 
 
 def ref_linear(layers, s_adv, eps, p, method):
-    """Fast-Lin or CROWN, every layer's bounds from the relaxed layers below (eq. 9)."""
+    """Fast-Lin or CROWN, every layer's bounds from the relaxed layers below (eqs. 3 and 10)."""
     bounds = [first_layer(layers, s_adv, eps, p)]
     for k in range(2, len(layers) + 1):
         w, b = layers[k - 1]
@@ -191,7 +191,7 @@ def test_kernels_equal_the_per_row_reference(method, p, net_name, batch):
 
 @pytest.mark.parametrize("method", METHODS)
 def test_one_layer_network_is_exact_and_equal(method):
-    """No ReLU: every method is the closed form of eq. 9 for one linear layer."""
+    """No ReLU: every method is the closed form of eq. 10 for one linear layer."""
     net = random_net(3, [4, 3])
     obs = np.random.default_rng(3).normal(size=(2, 4))
     eps = np.array([0.2, 0.0, 0.5, 0.1])
