@@ -24,7 +24,8 @@
 # is recomputed from the moved position). We pick the first decision close to the other agent
 # where CARRL would act differently, and show the ε-box, the nominal Q-values and the certified
 # lower bounds of every action. **CARRL's decision uses Fast-Lin**, the paper's relaxation
-# (eqs. 2-3 and 6-10); beside it, as our extensions, interval bound propagation (IBP, cheap and loose) and
+# (eqs. 2-3 and 6-10); beside it, as our extensions, interval bound propagation (IBP, cheap
+# and loose) and
 # CROWN (adaptive lower slopes), and the exact minimum over the box by mixed-integer
 # programming (MILP), the best any such bound can be.
 #

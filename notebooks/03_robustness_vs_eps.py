@@ -25,7 +25,8 @@
 # 5 seeds x 100 episodes of the paper's own test cases (seed file k, its first 100 cases in
 # order), the other agent's policy cycling with the case index over static, non-cooperative,
 # ORCA and GA3C-CADRL; the same episodes at every point (common random numbers).
-# **Bounds: Fast-Lin** (the paper's relaxation, eqs. 2-3 and 6-10) on an L∞ ball, for every figure and
+# **Bounds: Fast-Lin** (the paper's relaxation, eqs. 2-3 and 6-10) on an L∞ ball, for every
+# figure and
 # claim on this page unless a section says otherwise; CROWN (our extension) and PGD (ours) have
 # their own sections.
 #

@@ -1,6 +1,7 @@
 """The fast kernels equal an independent, per-row implementation of the paper's formulas.
 
-The reference below is written from the paper (Sec. 3, eqs. 2-3, the D, H definitions and eqs. 6-10) and the
+The reference below is written from the paper (Sec. 3, eqs. 2-3, the D, H definitions and
+eqs. 6-10) and the
 CROWN and IBP definitions, in float64 with plain loops over neurons and rows, sharing nothing
 with ``carrl.bounds`` but the weights: the active/inactive/undecided cases spelled out, the line
 chosen per coefficient sign, ``A^(k-1) = A^(k) W^(k) D^(k-1)`` row by row, the intercepts
