@@ -186,7 +186,7 @@ canonical6 = pd.DataFrame({
     "steps": runs6.steps,
     "time to goal (s)": np.where(runs6.reached_goal, runs6.steps * DT, np.nan),
 }).set_index("ε (m)")
-display(canonical6.round(3))
+display(canonical6.round(3).fillna({"time to goal (s)": "never"}))
 
 # %% [markdown]
 # ## Fig. 6 over the family of swaps
@@ -224,7 +224,8 @@ save_figure(fig, out_dir, "05_fig6_family")
 fig
 
 # %%
-display(summary6.drop(columns=["perturbation", "magnitude"]).set_index("eps").round(3))
+display(summary6.drop(columns=["perturbation", "magnitude"]).set_index("eps").round(3)
+        .fillna({"time_to_goal_mean": "never"}))
 
 
 # %% [markdown]
