@@ -1,0 +1,77 @@
+"""Validation episodes for CartPole: the held-out seeds that tuning and model selection may see.
+
+The paper-protocol evaluation uses seeds 0-4 (``carrl.evaluate.sweep``'s default). Everything
+that *chooses* something (the hyperparameter search's objective, the rule that picks the shipped
+network among many trained ones) is scored here instead, on ``VALIDATION_SEEDS``, so no choice
+is fitted to the numbers later reported. The episodes are the sweep's own (initial states from
+``default_rng(seed)``, uniform noise ``sigma * U[-1, 1]`` on all four observations, 200-step
+cap), only on other seeds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from carrl.evaluate import sweep
+
+__all__ = ["EVALUATION_SEEDS", "NOISE_SIGMA", "VALIDATION_SEEDS", "validation_rewards"]
+
+EVALUATION_SEEDS = (0, 1, 2, 3, 4)
+"""The paper-protocol evaluation seeds: never used to tune or select."""
+
+VALIDATION_SEEDS = (100, 101, 102, 103, 104)
+"""Held-out seeds for the search objective and the selection rule (disjoint from 0-4)."""
+
+NOISE_SIGMA = 0.25
+"""The paper's CartPole noise: uniform, sigma = 0.25 on all four observations (Sec. 4.2)."""
+
+
+def _check_seeds(seeds: Sequence[int]) -> tuple[int, ...]:
+    try:
+        out = tuple(int(s) for s in seeds)
+    except (TypeError, ValueError) as error:
+        raise TypeError(f"seeds must be a sequence of ints, got {seeds!r}") from error
+    if not out:
+        raise ValueError("seeds must not be empty")
+    clash = sorted(set(out) & set(EVALUATION_SEEDS))
+    if clash:
+        raise ValueError(f"validation seeds must avoid the evaluation seeds 0-4, got {clash}")
+    return out
+
+
+def validation_rewards(
+    model: Any,
+    sigmas: Sequence[float] = (0.0,),
+    seeds: Sequence[int] = VALIDATION_SEEDS,
+    episodes_per_seed: int = 100,
+) -> dict[float, np.ndarray]:
+    """Greedy (nominal DQN, no CARRL) episode rewards per noise ``sigma`` on validation seeds.
+
+    ``sigma = 0`` is the clean environment. Returns ``{sigma: rewards}`` with
+    ``len(seeds) * episodes_per_seed`` rewards each, in (seed, episode) order; every sigma sees
+    the same initial states. Evaluation seeds 0-4 are refused (``ValueError``).
+    """
+    seeds = _check_seeds(seeds)
+    if not isinstance(episodes_per_seed, int | np.integer) or episodes_per_seed < 1:
+        raise ValueError(f"episodes_per_seed must be a positive int, got {episodes_per_seed!r}")
+    values = [float(s) for s in sigmas]
+    if not values or any(not np.isfinite(s) or s < 0 for s in values):
+        raise ValueError(f"sigmas must be finite and >= 0, got {list(sigmas)!r}")
+    perturbations: dict[str, list[float]] = {}
+    if any(s == 0 for s in values):
+        perturbations["none"] = [0.0]
+    noisy = sorted({s for s in values if s > 0})
+    if noisy:
+        perturbations["uniform"] = noisy
+    df = sweep(model, "CartPole-v1", [0.0], perturbations, seeds=seeds,
+               episodes_per_seed=int(episodes_per_seed), cache=False, progress=False)
+    out: dict[float, np.ndarray] = {}
+    for sigma in values:
+        kind = "none" if sigma == 0 else "uniform"
+        rows = df[(df["perturbation"] == kind) & np.isclose(df["magnitude"], sigma)]
+        rows = rows.sort_values(["seed", "episode"])
+        out[sigma] = rows["reward"].to_numpy(dtype=np.float64)
+    return out
