@@ -6,7 +6,6 @@ writes ``<stem>.zip``, a per-episode CSV log and a JSON record of the run into a
 ``load_model`` (shipped model by name, or any path, with clear errors) and the CLI::
 
     python -m carrl.train cartpole|collision-avoidance [--seed S] [--steps N] [--out DIR]
-    python -m carrl.train tune cartpole [--trials N]      # optuna TPE search, prints the best
     python -m carrl.train card NAME                        # evaluate with sweep, write the card
     python -m carrl.train bench NAME                       # steps/s, single vs batched env
 
@@ -58,7 +57,6 @@ __all__ = [
     "render_card",
     "selection_score",
     "train",
-    "tune",
     "write_card",
 ]
 
@@ -903,7 +901,7 @@ def render_card(card: dict[str, Any]) -> str:
 
 
 # --------------------------------------------------------------------------------------------
-# Hyperparameter search (optuna, TPE), CartPole only: the paper tuned by Bayesian optimisation.
+# Greedy CartPole score (checkpoint selection); the hyperparameter search is carrl.tuning.
 
 
 def evaluate_greedy(model: DQN, config: TrainConfig, seeds: Sequence[int], episodes: int) -> float:
@@ -926,69 +924,18 @@ def evaluate_greedy(model: DQN, config: TrainConfig, seeds: Sequence[int], episo
     return float(np.mean(rewards))
 
 
-def tune(
-    name: str, trials: int, seed: int | None = None, steps: int | None = None
-) -> dict[str, Any]:
-    """Search DQN hyperparameters with optuna's TPE sampler; return the best values found.
-
-    Each trial trains one seed with checkpoint selection and scores its best checkpoint on the
-    held-out selection seeds (never the evaluation seeds 0-4 of the sweeps). CartPole only.
-    """
-    import optuna
-
-    config = get_config(name)
-    if config.env != "cartpole":
-        raise ValueError(
-            "tune supports the cartpole config only (collision avoidance uses the paper's values)"
-        )
-    seed = config.seed if seed is None else seed
-    torch.set_num_threads(1)
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
-
-    def objective(trial: optuna.Trial) -> float:
-        dqn = dict(config.dqn)
-        dqn["learning_rate"] = trial.suggest_float("learning_rate", 3e-4, 5e-3, log=True)
-        dqn["gamma"] = trial.suggest_categorical("gamma", [0.9, 0.95, 0.98, 0.99])
-        dqn["batch_size"] = trial.suggest_categorical("batch_size", [64, 128])
-        dqn["target_update_interval"] = trial.suggest_categorical(
-            "target_update_interval", [10, 250, 1000]
-        )
-        dqn["exploration_fraction"] = trial.suggest_float("exploration_fraction", 0.05, 0.3)
-        dqn["train_freq"] = trial.suggest_categorical("train_freq", [16, 64, 256])
-        dqn["gradient_steps"] = dqn["train_freq"] // 2
-        trial_config = replace(config, dqn=dqn)
-        env = make_train_env(trial_config, seed)
-        try:
-            model = build_model(trial_config, seed, env)
-            keep = KeepBest(trial_config, config.select_every or 5_000, config.select_episodes)
-            model.learn(total_timesteps=steps or config.total_timesteps, callback=keep)
-        finally:
-            env.close()
-        trial.set_user_attr("best_step", keep.best_step)
-        print(
-            f"trial {trial.number}: {keep.best_score:.1f} at {keep.best_step} {trial.params}",
-            flush=True,
-        )
-        return keep.best_score
-
-    study = optuna.create_study(direction="maximize", sampler=optuna.samplers.TPESampler(seed=seed))
-    study.optimize(objective, n_trials=trials)
-    return {"best_value": study.best_value, "best_params": study.best_params}
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    """The CLI: ``python -m carrl.train NAME [--seed --steps --out]`` or ``tune NAME``."""
+    """The CLI: ``python -m carrl.train NAME [--seed --steps --out]``, ``card`` or ``bench``."""
     parser = argparse.ArgumentParser(
         prog="python -m carrl.train", description=__doc__.split("\n")[0]
     )
     parser.add_argument(
-        "target", help=f"config name {sorted(CONFIGS)}, or 'tune' / 'card' / 'bench' NAME"
+        "target", help=f"config name {sorted(CONFIGS)}, or 'card' / 'bench' NAME"
     )
-    parser.add_argument("config", nargs="?", help="config name (after tune / card / bench)")
+    parser.add_argument("config", nargs="?", help="config name (after card / bench)")
     parser.add_argument("--seed", type=int, default=None, help="default: the config's seed")
     parser.add_argument("--steps", type=int, default=None, help="override total_timesteps")
     parser.add_argument("--out", default=None, help=f"output folder (default {MODELS_DIR})")
-    parser.add_argument("--trials", type=int, default=20, help="optuna trials (tune)")
     parser.add_argument("--bench-steps", type=int, default=3_000, help="steps per bench run")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     args = parser.parse_args(argv)
@@ -1002,14 +949,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error("bench needs a config name")
         print(json.dumps(bench(args.config, args.bench_steps), indent=2))
         return 0
-    if args.target == "tune":
-        if args.config is None:
-            parser.error("tune needs a config name, e.g. `tune cartpole`")
-        best = tune(args.config, args.trials, seed=args.seed, steps=args.steps)
-        print(json.dumps(best, indent=2))
-        return 0
     if args.target not in CONFIGS:
-        parser.error(f"unknown config {args.target!r}; choose from {sorted(CONFIGS)} or 'tune'")
+        parser.error(
+            f"unknown config {args.target!r}; choose from {sorted(CONFIGS)}, 'card' or 'bench'"
+        )
     result = train(
         args.target,
         seed=args.seed,
