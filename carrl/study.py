@@ -116,7 +116,10 @@ def study_config(search: str | os.PathLike[str] | None = None,
     if not best:
         raise ValueError(f"{path} has no completed best trial")
     settings = record["settings"]
-    config = config_from_params(best["params"], settings["base"], settings["steps"])
+    config = replace(
+        config_from_params(best["params"], settings["base"], settings["steps"]),
+        select_every=settings["select_every"], select_episodes=settings["select_episodes"],
+    )
     return config, {"search": str(path), "sha256": sha256_file(path), "trial": best["number"],
                     "value": best["value"]}
 

@@ -248,3 +248,30 @@ def test_parse_seeds_and_cli_help() -> None:
         with pytest.raises(SystemExit) as exit_info:
             S.main(argv)
         assert exit_info.value.code == 0
+
+
+def test_study_config_from_a_search_record(tmp_path: Path) -> None:
+    record = {
+        "best": {"number": 3, "value": 150.0,
+                 "params": {"learning_rate": 3e-3, "train_freq": 16, "gamma": 0.98}},
+        "settings": {"base": "cartpole", "steps": 1234, "select_every": 500,
+                     "select_episodes": 3},
+    }
+    path = tmp_path / "search.json"
+    path.write_text(json.dumps(record))
+    config, source = S.study_config(path)
+    assert config.total_timesteps == 1234 and config.select_every == 500
+    assert config.dqn["learning_rate"] == 3e-3 and config.dqn["gradient_steps"] == 8
+    assert source["trial"] == 3 and source["sha256"] == sha256_file(path)
+    path.write_text(json.dumps({**record, "best": None}))
+    with pytest.raises(ValueError, match="no completed best trial"):
+        S.study_config(path)
+
+
+def test_summarize_cli_writes_the_summary(tmp_path: Path) -> None:
+    table, _ = _synthetic_table(5, seed=3)
+    table.to_csv(tmp_path / "results.csv", index=False)
+    assert S.main(["summarize", str(tmp_path / "results.csv"), "--out",
+                   str(tmp_path / "summary.json")]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary == json.loads(json.dumps(distribution_summary(table)))
