@@ -70,6 +70,7 @@ __all__ = [
     "ObjectiveSettings",
     "config_from_params",
     "default_run_dir",
+    "enqueue_reference",
     "evaluate_trial",
     "export_summary",
     "main",
@@ -312,6 +313,18 @@ def recover_stale(study: optuna.Study) -> list[int]:
     return marked
 
 
+def enqueue_reference(study: optuna.Study, name: str = "cartpole") -> bool:
+    """Queue the named config's own hyperparameters once, as a reference point of the search.
+
+    Returns False if the study already holds that reference (user attribute ``reference``).
+    """
+    dqn = get_config(name).dqn
+    if any(t.user_attrs.get("reference") == name for t in study.get_trials(deepcopy=False)):
+        return False
+    study.enqueue_trial({k: dqn[k] for k in SEARCH_SPACE}, user_attrs={"reference": name})
+    return True
+
+
 def _count(study: optuna.Study, states: Sequence[TrialState], below: int | None = None) -> int:
     trials = study.get_trials(deepcopy=False, states=tuple(states))
     return sum(1 for t in trials if below is None or t.number < below)
@@ -373,11 +386,13 @@ def run_search(
     seed: int = 0,
     timeout_s: float | None = None,
     progress: bool = True,
+    reference: str | None = None,
 ) -> optuna.Study:
     """Run (or continue) the search until ``trials`` trials are done; return the study.
 
     ``workers`` processes optimise the same study (any optuna storage works across machines).
     ``timeout_s``: no new trial starts after this many seconds (running ones finish).
+    ``reference``: a config name whose own hyperparameters are queued once (``enqueue_reference``).
     """
     if not isinstance(trials, int) or isinstance(trials, bool) or trials < 1:
         raise ValueError(f"trials must be a positive int, got {trials!r}")
@@ -387,6 +402,8 @@ def run_search(
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     spec = (storage, None if run_dir is None else str(run_dir))
     study = _create_study(open_storage(*spec), study_name, settings, seed)
+    if reference is not None:
+        enqueue_reference(study, reference)
     stale = recover_stale(study)
     if stale:
         print(f"marked stale trials {stale} FAIL and re-enqueued them", file=sys.stderr)
@@ -430,7 +447,7 @@ def _update(bar: Any, study: optuna.Study) -> None:
 def _trial_row(trial: FrozenTrial) -> dict[str, Any]:
     start, end = trial.datetime_start, trial.datetime_complete
     keys = ("validation_reward", "train_reward_100", "train_reward_100_mean", "best_step",
-            "wall_time_s", "worker", "over_budget", "stale", "retry_of", "error")
+            "wall_time_s", "worker", "over_budget", "stale", "retry_of", "error", "reference")
     return {
         "number": trial.number,
         "state": trial.state.name,
@@ -514,6 +531,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     search.add_argument("--seed", type=int, default=0, help="sampler seed")
     search.add_argument("--timeout", type=float, default=None,
                         help="seconds after which no new trial starts")
+    search.add_argument("--reference", default=None,
+                        help="queue this named config's hyperparameters once, for comparison")
     search.add_argument("--no-progress", action="store_true")
     export = sub.choices["export"]
     export.add_argument("--out", default=None, help="JSON path (default: print)")
@@ -526,7 +545,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         study = run_search(args.trials, args.workers, args.run_dir, args.storage,
                            args.study_name, settings, args.seed, args.timeout,
-                           progress=not args.no_progress)
+                           progress=not args.no_progress, reference=args.reference)
         summary = export_summary(study)
         print(json.dumps({k: summary[k] for k in ("states", "wall_time_s", "best")}, indent=1))
         return 0

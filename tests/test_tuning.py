@@ -133,3 +133,12 @@ def test_cli_help() -> None:
         with pytest.raises(SystemExit) as exit_info:
             TU.main(argv)
         assert exit_info.value.code == 0
+
+
+def test_reference_config_is_queued_once(tmp_path: Path) -> None:
+    study = optuna.create_study(storage=TU.open_storage(None, tmp_path), study_name="r")
+    assert TU.enqueue_reference(study, "cartpole") is True
+    assert TU.enqueue_reference(study, "cartpole") is False
+    (queued,) = study.get_trials()
+    dqn = TU.get_config("cartpole").dqn
+    assert queued.system_attrs["fixed_params"] == {k: dqn[k] for k in TU.SEARCH_SPACE}
