@@ -16,9 +16,11 @@ the training seeds. Each trial also stores, as user attributes, the per-seed val
 the literal mean reward of the last 100 training episodes (``train_reward_100``, per seed and
 mean), the kept checkpoint's step and the wall time.
 
-**Pruning.** After every checkpoint score the trial reports the mean over its seeds so far of
-the best checkpoint score so far (step = seed index x steps + step); optuna's median pruner
-stops trials below the median of earlier trials at the same step, after a warm-up.
+**Pruning.** After each training seed the trial reports the mean validation reward over its
+seeds so far (step = seed index); optuna's percentile pruner stops a trial in the bottom
+``prune_percentile`` % of the completed trials at that step (e.g. one whose first network
+collapsed to a constant action). Checkpoint scores are *not* used for pruning: on 10 episodes
+they saturate at 200 early in most runs and predict the validation reward poorly.
 
 **Storage.** The study lives in a real optuna storage: by default a journal file
 (``JournalStorage`` + ``JournalFileBackend``) in the run folder, so re-running the same command
@@ -57,7 +59,7 @@ import torch
 from optuna.storages import BaseStorage, JournalStorage
 from optuna.storages.journal import JournalFileBackend
 from optuna.trial import FrozenTrial, TrialState
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.callbacks import CallbackList
 from tqdm.auto import tqdm
 
 from carrl.io import atomic_write_text, cache_dir, ensure_writable
@@ -112,7 +114,7 @@ class ObjectiveSettings:
     validation_episodes: int = 20
     select_every: int = 2_500
     select_episodes: int = 10
-    warmup_steps: int = 30_000  # the pruner waits this many (global) steps
+    prune_percentile: float = 25.0  # prune below this percentile of completed trials
     space: dict[str, dict[str, Any]] = field(default_factory=lambda: dict(SEARCH_SPACE))
 
     def __post_init__(self) -> None:
@@ -122,6 +124,8 @@ class ObjectiveSettings:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
         if not self.train_seeds:
             raise ValueError("train_seeds must not be empty")
+        if not 0 <= self.prune_percentile < 100:
+            raise ValueError(f"prune_percentile must be in [0, 100), got {self.prune_percentile}")
         if get_config(self.base).env != "cartpole":
             raise ValueError(f"the search tunes a cartpole config, not {self.base!r}")
 
@@ -158,48 +162,20 @@ def config_from_params(
     )
 
 
-class _ReportCheckpoints(BaseCallback):
-    """Report each new checkpoint score of ``keep`` to the trial; stop the run when pruned."""
-
-    def __init__(self, keep: KeepBest, trial: optuna.Trial, offset: int, done: list[float]):
-        super().__init__()
-        self.keep, self.trial, self.offset, self.done = keep, trial, offset, done
-        self.seen = 0
-        self.pruned = False
-
-    def _on_step(self) -> bool:
-        if len(self.keep.history) == self.seen:
-            return True
-        self.seen = len(self.keep.history)
-        step = self.offset + int(self.keep.history[-1][0])
-        value = float(np.mean([*self.done, self.keep.best_score]))
-        self.trial.report(value, step)
-        if self.trial.should_prune():
-            self.pruned = True
-            return False
-        return True
-
-
 def _train_one(
-    config: TrainConfig, seed: int, settings: ObjectiveSettings, trial: optuna.Trial | None,
-    offset: int, done: list[float],
-) -> tuple[Any, KeepBest, EpisodeLog, bool]:
+    config: TrainConfig, seed: int, settings: ObjectiveSettings
+) -> tuple[Any, KeepBest, EpisodeLog]:
     env = make_train_env(config, seed)
     try:
         model = build_model(config, seed, env)
         keep = KeepBest(config, settings.select_every, settings.select_episodes)
         log = EpisodeLog(window=100)
-        callbacks: list[BaseCallback] = [log, keep]
-        report = None
-        if trial is not None:
-            report = _ReportCheckpoints(keep, trial, offset, done)
-            callbacks.append(report)
-        model.learn(total_timesteps=config.total_timesteps, callback=CallbackList(callbacks))
+        model.learn(total_timesteps=config.total_timesteps, callback=CallbackList([log, keep]))
     finally:
         env.close()
     if keep.best_state is not None:
         model.policy.load_state_dict(keep.best_state)
-    return model, keep, log, bool(report is not None and report.pruned)
+    return model, keep, log
 
 
 def evaluate_trial(
@@ -208,26 +184,27 @@ def evaluate_trial(
     """Train ``params`` on every training seed and score it (the objective in the module doc).
 
     Returns ``{"value", "validation_reward", "train_reward_100", "best_step", "wall_time_s",
-    "pruned"}`` (lists per seed where it says so). With a ``trial``, checkpoint scores are
-    reported for pruning; a pruned run stops early with ``"pruned": True`` and no value.
+    "pruned"}`` (lists per seed where it says so). With a ``trial``, the running mean is
+    reported after each seed but the last; a pruned trial stops with ``"pruned": True``.
     """
     config = config_from_params(params, settings.base, settings.steps)
     torch.set_num_threads(1)
     start = time.perf_counter()
     out: dict[str, Any] = {"validation_reward": [], "train_reward_100": [], "best_step": []}
     for index, seed in enumerate(settings.train_seeds):
-        model, keep, log, pruned = _train_one(
-            config, int(seed), settings, trial, index * settings.steps, out["validation_reward"]
-        )
-        if pruned:
-            out.update(value=None, pruned=True, wall_time_s=time.perf_counter() - start)
-            return out
+        model, keep, log = _train_one(config, int(seed), settings)
         rewards = validation_rewards(
             model, (0.0,), settings.validation_seeds, settings.validation_episodes
         )[0.0]
         out["validation_reward"].append(float(rewards.mean()))
         out["train_reward_100"].append(log.rows[-1]["mean_reward_100"] if log.rows else None)
         out["best_step"].append(int(keep.best_step))
+        last = index == len(settings.train_seeds) - 1
+        if trial is not None and not last:
+            trial.report(float(np.mean(out["validation_reward"])), index)
+            if trial.should_prune():
+                out.update(value=None, pruned=True, wall_time_s=time.perf_counter() - start)
+                return out
     out.update(
         value=float(np.mean(out["validation_reward"])),
         pruned=False,
@@ -267,8 +244,9 @@ def _create_study(storage: BaseStorage | str, name: str, settings: ObjectiveSett
         study.set_user_attr("settings", record)
         study.set_user_attr("sampler", {"name": "TPESampler", "seed": seed, "multivariate": True,
                                         "constant_liar": True, "n_startup_trials": 10})
-        study.set_user_attr("pruner", {"name": "MedianPruner", "n_startup_trials": 5,
-                                       "n_warmup_steps": settings.warmup_steps})
+        study.set_user_attr("pruner", {"name": "PercentilePruner", "n_startup_trials": 5,
+                                       "percentile": settings.prune_percentile,
+                                       "reported": "mean validation reward after each seed"})
         study.set_user_attr("objective", __doc__.split("**Objective (maximised).**")[1]
                             .split("**Pruning.**")[0].strip().replace("\n", " "))
     elif stored != record:
@@ -347,7 +325,7 @@ def _worker(storage_spec: tuple[str | None, str | None], name: str, settings: Ob
         seed=_sampler_seed(seed, worker, n_existing), multivariate=True, constant_liar=True,
         n_startup_trials=10,
     )
-    pruner = optuna.pruners.MedianPruner(n_startup_trials=5, n_warmup_steps=settings.warmup_steps)
+    pruner = optuna.pruners.PercentilePruner(settings.prune_percentile, n_startup_trials=5)
     study = optuna.load_study(study_name=name, storage=storage, sampler=sampler, pruner=pruner)
     while _count(study, _USED) < budget and (deadline is None or time.time() < deadline):
         trial = study.ask()
@@ -456,6 +434,7 @@ def _trial_row(trial: FrozenTrial) -> dict[str, Any]:
         "start": start.isoformat() if start else None,
         "end": end.isoformat() if end else None,
         "last_step": trial.last_step,
+        "intermediate": {str(k): v for k, v in sorted(trial.intermediate_values.items())},
         **{k: trial.user_attrs[k] for k in keys if k in trial.user_attrs},
     }
 
@@ -479,6 +458,7 @@ def export_summary(study: optuna.Study) -> dict[str, Any]:
         "settings": study.user_attrs.get("settings"),
         "sampler": study.user_attrs.get("sampler"),
         "pruner": study.user_attrs.get("pruner"),
+        "history": study.user_attrs.get("history"),
         "states": {k: v for k, v in states.items() if v},
         "wall_time_s": wall,
         "best": None if best is None else {
@@ -527,7 +507,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                         default=ObjectiveSettings.validation_episodes, help="per validation seed")
     search.add_argument("--select-every", type=int, default=ObjectiveSettings.select_every)
     search.add_argument("--select-episodes", type=int, default=ObjectiveSettings.select_episodes)
-    search.add_argument("--warmup-steps", type=int, default=ObjectiveSettings.warmup_steps)
+    search.add_argument("--prune-percentile", type=float,
+                        default=ObjectiveSettings.prune_percentile,
+                        help="prune trials below this percentile after each seed (0: never)")
     search.add_argument("--seed", type=int, default=0, help="sampler seed")
     search.add_argument("--timeout", type=float, default=None,
                         help="seconds after which no new trial starts")
@@ -541,7 +523,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         settings = ObjectiveSettings(
             steps=args.steps, train_seeds=tuple(args.train_seeds),
             validation_episodes=args.validation_episodes, select_every=args.select_every,
-            select_episodes=args.select_episodes, warmup_steps=args.warmup_steps,
+            select_episodes=args.select_episodes, prune_percentile=args.prune_percentile,
         )
         study = run_search(args.trials, args.workers, args.run_dir, args.storage,
                            args.study_name, settings, args.seed, args.timeout,

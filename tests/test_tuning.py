@@ -17,7 +17,7 @@ from carrl import tuning as TU
 
 TINY = TU.ObjectiveSettings(
     steps=300, train_seeds=(7,), validation_episodes=2, select_every=150, select_episodes=1,
-    warmup_steps=0,
+    prune_percentile=0.0,
 )
 
 
