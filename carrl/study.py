@@ -119,6 +119,14 @@ def study_config(search: str | os.PathLike[str] | None = None,
     config = replace(
         config_from_params(best["params"], settings["base"], settings["steps"]),
         select_every=settings["select_every"], select_episodes=settings["select_episodes"],
+        notes=(
+            "gymnasium CartPole-v1 with the paper's 200-step limit, the paper's 2 x 4 network; "
+            "DQN hyperparameters from the Bayesian-optimisation search (optuna TPE, "
+            f"carrl.tuning): trial {best['number']} of {len(record.get('trials', []))}, "
+            f"objective {best['value']:.1f} (mean greedy validation reward over its training "
+            f"seeds). The best of the checkpoints scored every {settings['select_every']} steps "
+            f"({settings['select_episodes']} held-out episodes) is kept."
+        ),
     )
     return config, {"search": str(path), "sha256": sha256_file(path), "trial": best["number"],
                     "value": best["value"]}
