@@ -75,6 +75,7 @@ __all__ = [
     "enqueue_reference",
     "evaluate_trial",
     "export_summary",
+    "make_pruner",
     "main",
     "open_storage",
     "run_search",
@@ -308,6 +309,12 @@ def _count(study: optuna.Study, states: Sequence[TrialState], below: int | None 
     return sum(1 for t in trials if below is None or t.number < below)
 
 
+def make_pruner(settings: ObjectiveSettings) -> optuna.pruners.BasePruner:
+    """Prune trials in the bottom ``settings.prune_percentile`` % at a step (after 5 trials)."""
+    # optuna's percentile is the share *kept* (25 keeps the top quarter), hence 100 - p.
+    return optuna.pruners.PercentilePruner(100.0 - settings.prune_percentile, n_startup_trials=5)
+
+
 def _sampler_seed(seed: int, worker: int, n_existing: int) -> int:
     """A sampler seed per worker and resume point: workers and resumed runs draw new points."""
     return int(np.random.SeedSequence([seed, worker, n_existing]).generate_state(1)[0])
@@ -325,7 +332,7 @@ def _worker(storage_spec: tuple[str | None, str | None], name: str, settings: Ob
         seed=_sampler_seed(seed, worker, n_existing), multivariate=True, constant_liar=True,
         n_startup_trials=10,
     )
-    pruner = optuna.pruners.PercentilePruner(settings.prune_percentile, n_startup_trials=5)
+    pruner = make_pruner(settings)
     study = optuna.load_study(study_name=name, storage=storage, sampler=sampler, pruner=pruner)
     while _count(study, _USED) < budget and (deadline is None or time.time() < deadline):
         trial = study.ask()

@@ -142,3 +142,18 @@ def test_reference_config_is_queued_once(tmp_path: Path) -> None:
     (queued,) = study.get_trials()
     dqn = TU.get_config("cartpole").dqn
     assert queued.system_attrs["fixed_params"] == {k: dqn[k] for k in TU.SEARCH_SPACE}
+
+
+def test_pruner_prunes_the_bottom_percentile_only() -> None:
+    settings = TU.ObjectiveSettings(prune_percentile=25.0)
+    study = optuna.create_study(direction="maximize", pruner=TU.make_pruner(settings))
+    for value in np.linspace(0.0, 100.0, 21):  # completed trials' first-seed values
+        study.add_trial(optuna.trial.create_trial(value=float(value),
+                                                  intermediate_values={0: float(value)}))
+    threshold = np.percentile(np.linspace(0.0, 100.0, 21), 25.0)
+    for value, pruned in ((threshold - 1, True), (threshold + 1, False), (99.0, False)):
+        trial = study.ask()
+        trial.report(value, 0)
+        assert bool(trial.should_prune()) == pruned
+        study.tell(trial, state=TrialState.PRUNED if pruned else TrialState.COMPLETE,
+                   values=None if pruned else value)
