@@ -21,6 +21,7 @@ CLI::
     python -m carrl.study select --run-dir DIR
     python -m carrl.study summarize TABLE.csv|parquet [--out summary.json]
     python -m carrl.study ship --run-dir DIR --to FOLDER [--force]
+    python -m carrl.study export --run-dir DIR [--to carrl/data/cartpole_study]
 
 Every step resumes: networks (and validations) already in the folder are skipped.
 """
@@ -46,13 +47,15 @@ from tqdm.auto import tqdm
 
 from carrl.diagnosis import diagnose, nominal_states
 from carrl.distribution import distribution_summary
-from carrl.io import atomic_write, atomic_write_text, ensure_writable, sha256_file
+from carrl.io import PACKAGE_ROOT, atomic_write, atomic_write_text, ensure_writable, sha256_file
 from carrl.train import TrainConfig, get_config, train
 from carrl.tuning import config_from_params
 from carrl.validation import NOISE_SIGMA, VALIDATION_SEEDS, validation_rewards
 
 __all__ = [
     "CLEAN_THRESHOLD",
+    "DATA_DIR",
+    "export_records",
     "SELECTION_RULE",
     "load_study_config",
     "main",
@@ -68,6 +71,9 @@ __all__ = [
 ]
 
 CLEAN_THRESHOLD = 195.0
+DATA_DIR = PACKAGE_ROOT / "data" / "cartpole_study"
+"""The shipped study record (search, per-network validation, selection): small files only."""
+RECORDS = ("study.json", "networks.csv", "selection.json")
 
 
 def selection_rule(threshold: float = CLEAN_THRESHOLD) -> str:
@@ -337,6 +343,21 @@ def ship(run_dir: str | os.PathLike[str], to: str | os.PathLike[str], seed: int 
             for name in names]
 
 
+def export_records(run_dir: str | os.PathLike[str],
+                   to: str | os.PathLike[str] = DATA_DIR) -> list[Path]:
+    """Copy the run's small records (``RECORDS``) into ``to`` (default: the shipped ``DATA_DIR``).
+
+    ``ValueError`` naming what is missing: run ``train``, ``validate`` and ``select`` first.
+    """
+    run = Path(run_dir)
+    missing = [name for name in RECORDS if not (run / name).is_file()]
+    if missing:
+        raise ValueError(f"{run} lacks {missing}; run train, validate and select first")
+    target = ensure_writable(to)
+    return [atomic_write(target / name, lambda tmp, n=name: shutil.copyfile(run / n, tmp))
+            for name in RECORDS]
+
+
 def _read_table(path: str | os.PathLike[str]) -> pd.DataFrame:
     path = Path(path)
     if path.suffix == ".parquet":
@@ -357,6 +378,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "select": "apply the selection rule, write selection.json",
         "summarize": "distribution summary of a per-network CARRL results table",
         "ship": "copy the selected network into a models folder",
+        "export": "copy the run's small records (study, networks, selection) into the package",
     }
     for name, text in commands.items():
         p = sub.add_parser(name, help=text, description=text)
@@ -380,6 +402,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     sh.add_argument("--to", required=True, help="destination folder (e.g. models)")
     sh.add_argument("--seed", type=int, default=None, help="default: the selected network")
     sh.add_argument("--force", action="store_true", help="replace existing files")
+    sub.choices["export"].add_argument("--to", default=str(DATA_DIR),
+                                       help="destination folder (default: the shipped records)")
     args = parser.parse_args(argv)
     if args.command == "train":
         config, source = study_config(args.search, args.config)
@@ -405,6 +429,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(text, end="")
         else:
             print(atomic_write_text(args.out, text))
+    elif args.command == "export":
+        for path in export_records(args.run_dir, args.to):
+            print(path)
     else:
         for path in ship(args.run_dir, args.to, args.seed, args.force):
             print(path)

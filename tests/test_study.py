@@ -56,13 +56,13 @@ def test_training_runner_resumes_and_keeps_one_config(run_dir: Path) -> None:
 
 def test_validate_select_and_ship(run_dir: Path, tmp_path: Path) -> None:
     table = S.validate_networks(run_dir, episodes_per_seed=2, progress=False)
-    assert list(table["seed"]) == [0, 1, 2]
+    assert {0, 1} <= set(table["seed"])  # (seed 2 too when the resume test ran first)
     assert (run_dir / "networks.csv").is_file()
     assert table["validation_episodes"].eq(2).all()
     assert ((table["clean"] >= 1) & (table["clean"] <= 200)).all()
     assert (table["asymmetry"] >= 1).all()
     result = S.select_network(table, threshold=0)
-    assert result["selected_seed"] in (0, 1, 2)
+    assert result["selected_seed"] in set(table["seed"])
     (run_dir / "selection.json").write_text(json.dumps(result))
     written = S.ship(run_dir, tmp_path / "models")
     assert [p.name for p in written][0] == "cartpole_dqn.zip"
@@ -70,6 +70,11 @@ def test_validate_select_and_ship(run_dir: Path, tmp_path: Path) -> None:
     assert sha256_file(written[0]) == sha256_file(source)
     with pytest.raises(FileExistsError, match="--force"):
         S.ship(run_dir, tmp_path / "models")
+    records = S.export_records(run_dir, tmp_path / "records")
+    assert sorted(p.name for p in records) == sorted(S.RECORDS)
+    assert json.loads(records[-1].read_text())["selected_seed"] == result["selected_seed"]
+    with pytest.raises(ValueError, match="lacks"):
+        S.export_records(tmp_path / "records" / "nothing", tmp_path / "x")
 
 
 def _expected_selection(df: pd.DataFrame, threshold: float) -> int:
