@@ -129,6 +129,40 @@ CONFIGS: dict[str, TrainConfig] = {
             "2.3e-3) reached ~100-115 in 60k steps."
         ),
     ),
+    "cartpole-tuned": TrainConfig(
+        name="cartpole-tuned",
+        env="cartpole",
+        stem="cartpole_tuned_dqn",
+        net_arch=(4, 4),
+        total_timesteps=60_000,
+        select_every=2_500,
+        select_episodes=10,
+        # The best trial of the Bayesian-optimisation search (carrl.tuning; the record is
+        # carrl/data/cartpole_study/search.json), trained by the study for 24 seeds.
+        dqn={
+            "learning_rate": 0.009343988114420077,
+            "batch_size": 128,
+            "buffer_size": 100_000,
+            "learning_starts": 5_000,
+            "gamma": 0.9,
+            "target_update_interval": 100,
+            "train_freq": 256,
+            "gradient_steps": 128,
+            "exploration_fraction": 0.4683199503472967,
+            "exploration_final_eps": 0.03806357883103621,
+        },
+        seed=22,
+        notes=(
+            "gymnasium CartPole-v1 with the paper's 200-step limit, the paper's 2 x 4 network. "
+            "DQN hyperparameters found by Bayesian optimisation (optuna TPE, `carrl.tuning`) on "
+            "the nominal greedy validation reward of networks trained for 60k steps on two "
+            "training seeds (trial 42, objective 200.0). The study trained seeds 0-23 of this "
+            "config (`carrl.study`); seed 22 was selected by the rule fixed before any CARRL "
+            "result: among networks with clean validation reward >= 195 (19 of 24), the median "
+            "under uniform noise sigma = 0.25 on validation seeds 100-104. The best of the "
+            "checkpoints scored every 2,500 steps (10 held-out episodes) is kept."
+        ),
+    ),
     "collision-avoidance": TrainConfig(
         name="collision-avoidance",
         env="collision-avoidance",

@@ -280,3 +280,16 @@ def test_summarize_cli_writes_the_summary(tmp_path: Path) -> None:
                    str(tmp_path / "summary.json")]) == 0
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary == json.loads(json.dumps(distribution_summary(table)))
+
+
+def test_tuned_config_is_the_shipped_search_and_selection() -> None:
+    searched, _ = S.study_config(S.DATA_DIR / "search.json")
+    tuned = get_config("cartpole-tuned")
+    for field in ("dqn", "net_arch", "total_timesteps", "select_every", "select_episodes"):
+        assert getattr(tuned, field) == getattr(searched, field), field
+    recorded = S.load_study_config(S.DATA_DIR)
+    assert recorded.dqn == tuned.dqn
+    selection = json.loads((S.DATA_DIR / "selection.json").read_text())
+    assert tuned.seed == selection["selected_seed"]
+    networks = pd.read_csv(S.DATA_DIR / "networks.csv")
+    assert S.select_network(networks)["selected_seed"] == selection["selected_seed"]
