@@ -23,7 +23,7 @@ from carrl.attacks import UniformNoise
 from carrl.bounds import METHODS
 from carrl.cards import render_markdown, write_card
 from carrl.defense import CARRLPolicy
-from carrl.domains import DOMAINS, get_domain
+from carrl.domains import domain_names, get_domain
 from carrl.envs import OPPONENTS, SENSED_POSITION, paper_cases, test_cases
 from carrl.evaluate import SweepConfig, summarize, sweep
 from carrl.io import atomic_write
@@ -134,7 +134,7 @@ def _add_sweep(commands: argparse._SubParsersAction) -> None:
         "with 95 % bootstrap intervals per grid point and optionally write every episode's row.",
     )
     parser.add_argument("model", help=f"shipped model {sorted(SHIPPED)} or a path to a .zip")
-    parser.add_argument("--domain", choices=sorted(DOMAINS), default=None,
+    parser.add_argument("--domain", choices=domain_names(), default=None,
                         help="default: the shipped model's")
     parser.add_argument("--eps", type=float, nargs="+", default=[0.0],
                         help="CARRL radii in the sensor's units (m for collision avoidance)")
@@ -172,7 +172,7 @@ def _write_rows(df: pd.DataFrame, path: Path) -> None:
 def _sweep(args: argparse.Namespace) -> None:
     if args.domain is None and args.model not in SHIPPED:
         raise ValueError(f"--domain is needed for a model file ({args.model}); one of "
-                         f"{sorted(DOMAINS)}")
+                         f"{domain_names()}")
     domain = get_domain(args.domain or SHIPPED[args.model].env_id).name
     env = {key: value for key, value in (("opponent", args.opponent), ("cases", args.cases))
            if value is not None}

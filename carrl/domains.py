@@ -7,11 +7,15 @@ set (with defaults and checks), the factory that builds a batch of episodes from
 ``get_domain(name)`` returns a registered domain; ``register_domain`` adds one.
 
 Built in: ``"collision-avoidance"`` (the paper's pedestrian domain: the paper's own test cases by
-default, the other agent's policy cycling with the case index) and ``"cartpole"``.
+default, the other agent's policy cycling with the case index) and ``"cartpole"``. Optional
+domains (``OPTIONAL_DOMAINS``: ``"highway"``, ours) live in their own modules, imported by
+``get_domain`` on first use, so that importing the sweeps does not import their simulators
+(highway-env and pygame take most of a second).
 """
 
 from __future__ import annotations
 
+import importlib
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -39,7 +43,8 @@ from carrl.envs.paper_test_cases import paper_cases as load_paper_cases
 from carrl.envs.sensing import SENSORS as CA_SENSORS
 from carrl.sensing import Sensor
 
-__all__ = ["DOMAINS", "Domain", "get_domain", "register_domain"]
+__all__ = ["DOMAINS", "OPTIONAL_DOMAINS", "Domain", "domain_names", "get_domain",
+           "register_domain"]
 
 BatchFactory = Callable[[np.ndarray, np.ndarray, Mapping[str, Any]], tuple[Any, dict[str, Any]]]
 
@@ -83,6 +88,10 @@ class Domain:
 
 
 DOMAINS: dict[str, Domain] = {}
+OPTIONAL_DOMAINS: dict[str, tuple[str, str]] = {
+    "highway": ("carrl/Highway-v0", "carrl.highway_domain"),
+}
+"""Domains registered by their own module on first use: name -> (env id, module)."""
 
 
 def register_domain(domain: Domain) -> None:
@@ -92,15 +101,26 @@ def register_domain(domain: Domain) -> None:
     DOMAINS[domain.name] = domain
 
 
+def domain_names() -> list[str]:
+    """Every domain ``get_domain`` knows, registered or optional (not yet imported), sorted."""
+    return sorted(set(DOMAINS) | set(OPTIONAL_DOMAINS))
+
+
 def get_domain(name: str) -> Domain:
-    """The registered domain called ``name`` (or with gymnasium id ``name``)."""
+    """The registered domain called ``name`` (or with gymnasium id ``name``).
+
+    An optional domain's module is imported (and registers it) the first time it is asked for.
+    """
     if isinstance(name, str):
+        for key, (env_id, module) in OPTIONAL_DOMAINS.items():
+            if name in (key, env_id) and key not in DOMAINS:
+                importlib.import_module(module)
         if name in DOMAINS:
             return DOMAINS[name]
         for domain in DOMAINS.values():
             if domain.env_id == name:
                 return domain
-    raise ValueError(f"unknown domain {name!r}; known: {sorted(DOMAINS)}")
+    raise ValueError(f"unknown domain {name!r}; known: {domain_names()}")
 
 
 def _options(name: str, given: Mapping[str, Any], defaults: Mapping[str, Any]) -> dict[str, Any]:

@@ -37,6 +37,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
+from carrl.domains import get_domain
 from carrl.envs import ACTIONS, BatchedCollisionAvoidance, CollisionAvoidanceVecEnv, test_cases
 from carrl.envs.cartpole import CARTPOLE_MAX_STEPS, CartPoleBatch
 from carrl.envs.opponent_policies import ORCA_TIME_HORIZON
@@ -175,8 +176,9 @@ CONFIGS: dict[str, TrainConfig] = {
         env="highway",
         stem="highway_dqn",
         net_arch=(256, 256),
-        total_timesteps=40_000,
-        # highway-env's documented DQN baseline (scripts/sb3_highway_dqn.py), 40k steps.
+        total_timesteps=80_000,
+        # highway-env's documented DQN baseline (scripts/sb3_highway_dqn.py), 80k steps, with the
+        # exploration decaying over the same 28k steps as in a 40k-step run of the baseline.
         dqn={
             "learning_rate": 5e-4,
             "buffer_size": 15_000,
@@ -186,8 +188,10 @@ CONFIGS: dict[str, TrainConfig] = {
             "train_freq": 1,
             "gradient_steps": 1,
             "target_update_interval": 50,
-            "exploration_fraction": 0.7,
+            "exploration_fraction": 0.35,
         },
+        select_every=5_000,
+        select_episodes=40,
         notes=(
             "Ours, beyond the paper: carrl/Highway-v0 (highway-fast-v0 with the fixed Kinematics "
             "observation of carrl.envs.highway, 5 cars x presence, x, y, vx, vy, flattened) and "
@@ -356,7 +360,9 @@ def selection_score(model: DQN, config: TrainConfig, episodes: int) -> float:
 
     CartPole: mean episode reward. Collision avoidance: goal rate minus collision rate over the
     mixed opponent cycle (in the training env's settings), so a checkpoint that reaches goals by
-    bumping into others scores low.
+    bumping into others scores low. Highway: mean greedy episode reward (highway-env's own
+    objective: per-step speed and lane reward in [0, 1]; a crash ends the episode, forfeiting the
+    rest) on the domain's default episodes ``(SELECTION_SEED, e)``, as trained.
     """
     if config.env == "cartpole":
         return evaluate_greedy(model, config, seeds=(SELECTION_SEED,), episodes=episodes)
@@ -366,6 +372,16 @@ def selection_score(model: DQN, config: TrainConfig, episodes: int) -> float:
         env = BatchedCollisionAvoidance(cases, "mixed", orca_time_horizon=horizon)
         result = run_episodes(env, model, default_action=len(ACTIONS) // 2)
         return float(result.reached_goal.mean() - result.collided.mean())
+    if config.env == "highway":
+        domain = get_domain("highway")
+        keys = np.arange(episodes)
+        batch, _ = domain.make_batch(np.full(episodes, SELECTION_SEED), keys,
+                                     domain.check_options({}))
+        try:
+            return float(run_episodes(batch, model, default_action=domain.default_action)
+                         .reward.mean())
+        finally:
+            batch.close()
     raise ValueError(f"no selection score for env {config.env!r}")
 
 

@@ -43,11 +43,13 @@ from carrl.ball import check_p
 from carrl.sensing import Sensor, as_delta
 
 __all__ = [
+    "ACTIONS",
     "BASE_ENV_ID",
     "ENV_CONFIG",
     "ENV_ID",
     "FEATURES",
     "FEATURES_RANGE",
+    "IDLE",
     "N_ACTIONS",
     "OBSERVATION",
     "OBS_NAMES",
@@ -86,7 +88,10 @@ OBSERVATION: dict[str, Any] = {
 """highway-env's ``Kinematics`` observation config, every option that matters spelled out."""
 ENV_CONFIG: dict[str, Any] = {"observation": OBSERVATION}
 """Overrides of ``BASE_ENV_ID``'s defaults (only the observation: the rest is the baseline's)."""
-N_ACTIONS = 5
+ACTIONS: tuple[str, ...] = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
+"""highway-env's ``DiscreteMetaAction`` meta-actions, by index."""
+N_ACTIONS = len(ACTIONS)
+IDLE = ACTIONS.index("IDLE")
 OBS_NAMES: tuple[str, ...] = tuple(
     f"{'ego' if row == 0 else f'veh{row}'}_{feature}"
     for row in range(VEHICLES)
