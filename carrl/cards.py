@@ -22,6 +22,7 @@ import pandas as pd
 import stable_baselines3
 import torch
 
+from carrl.domains import get_domain
 from carrl.evaluate import SweepConfig, summarize, sweep
 from carrl.io import atomic_write_text, ensure_writable, sha256_file
 from carrl.models import ModelFiles, load_model, shipped, shipping_folder
@@ -32,7 +33,10 @@ __all__ = [
     "BENCHMARK_KEYS",
     "CARD_EVALUATION",
     "CARD_METRICS",
+    "DEFAULT_EPISODES",
     "PAPER_OPPONENTS",
+    "card_episodes",
+    "card_metrics",
     "card_points",
     "find_point",
     "render_card",
@@ -51,13 +55,37 @@ CARD_EVALUATION: dict[str, dict[str, Any]] = {
         "eps_values": [0.0, 0.05, 0.1, 0.15, 0.2],
         "perturbations": {"none": [0.0], "fgst": [0.23], "uniform": [0.55]},
     },
+    "highway": {
+        "domain": "highway",
+        "eps_values": [0.0],
+        "perturbations": {"none": [0.0], "uniform": [2.0]},
+        # 20 episodes per seed (100 per point, not the sweeps' 500): highway-env steps ~50
+        # times per second, and the test suite recomputes every card number.
+        "episodes_per_seed": 20,
+    },
 }
-"""The grid each model card reports (the quality bar's points), run by ``carrl.evaluate.sweep``."""
+"""The grid each model card reports (the quality bar's points), run by ``carrl.evaluate.sweep``.
+
+``episodes_per_seed`` (default ``DEFAULT_EPISODES``) is the card's own count; the highway card's
+CARRL curves are the shipped sweep rows (``carrl.shipped_rows``), 5 x 100 episodes per point.
+"""
+DEFAULT_EPISODES = 100
 
 CARD_METRICS = ("reward", "reached_goal", "collided")
+"""The metrics of every card; a domain's own (``Domain.metrics``, e.g. highway's ``speed``) add."""
 PAPER_OPPONENTS = ("static", "noncoop", "orca")  # the quality bar's opponents
 UNBLOCKED = "all, not blocked"
 """The card group without the episodes whose static other agent stands on the RL agent's goal."""
+
+
+def card_metrics(domain: str) -> tuple[str, ...]:
+    """``CARD_METRICS`` and the domain's own per-episode metrics."""
+    return CARD_METRICS + tuple(get_domain(domain).metrics)
+
+
+def card_episodes(name: str) -> int:
+    """Episodes per seed and point of model ``name``'s card."""
+    return int(CARD_EVALUATION[name].get("episodes_per_seed", DEFAULT_EPISODES))
 
 
 def card_points(df: pd.DataFrame, seed: int = 0) -> list[dict[str, Any]]:
@@ -65,7 +93,12 @@ def card_points(df: pd.DataFrame, seed: int = 0) -> list[dict[str, Any]]:
 
     Groups: "all" episodes; "all, not blocked" (without the episodes whose static other agent
     stands on the RL agent's goal); each opponent; "static+noncoop+orca" (not blocked).
+    Metrics: ``card_metrics`` of the rows' domain.
     """
+    domains = df["domain"].unique()
+    if len(domains) != 1:
+        raise ValueError(f"a card describes one domain; the rows have {list(domains)}")
+    metrics = card_metrics(str(domains[0]))
     groups = [("all", df)]
     if df["blocked"].any():
         groups.append((UNBLOCKED, df[~df["blocked"]]))
@@ -77,7 +110,7 @@ def card_points(df: pd.DataFrame, seed: int = 0) -> list[dict[str, Any]]:
     points = []
     by = ["perturbation", "magnitude", "eps"]
     for opponent, group in groups:
-        summary = summarize(group, by=by, metrics=CARD_METRICS, seed=seed)
+        summary = summarize(group, by=by, metrics=metrics, seed=seed)
         for _, row in summary.iterrows():
             key = {k: row[k] for k in by}
             sel = group[
@@ -92,7 +125,7 @@ def card_points(df: pd.DataFrame, seed: int = 0) -> list[dict[str, Any]]:
                 "opponent": opponent,
                 "n": int(row["n"]),
             }
-            for m in CARD_METRICS:
+            for m in metrics:
                 values = sel[m].to_numpy(dtype=np.float64)
                 point[m] = {
                     "mean": float(row[f"{m}_mean"]),
@@ -139,12 +172,16 @@ def _checked_benchmark(benchmark: Mapping[str, Any] | None) -> dict[str, Any] | 
 
 
 def card_config(name: str, model: Any, seeds: Sequence[int] = (0, 1, 2, 3, 4),
-                episodes_per_seed: int = 100) -> SweepConfig:
-    """The sweep a card reports for model ``name`` (the paper's cases and Fast-Lin bounds)."""
+                episodes_per_seed: int | None = None) -> SweepConfig:
+    """The sweep a card reports for model ``name`` (the paper's cases and Fast-Lin bounds).
+
+    ``episodes_per_seed`` defaults to the card's own (``card_episodes``).
+    """
     grid = CARD_EVALUATION[name]
+    episodes = card_episodes(name) if episodes_per_seed is None else episodes_per_seed
     return SweepConfig(model, grid["domain"], eps=grid["eps_values"],
                        perturbations=grid["perturbations"], seeds=tuple(seeds),
-                       episodes=episodes_per_seed, method="fast-lin")
+                       episodes=episodes, method="fast-lin")
 
 
 def _writable_files(name: str, models_dir: str | os.PathLike[str] | None) -> ModelFiles:
@@ -161,7 +198,7 @@ def write_card(
     name: str,
     models_dir: str | os.PathLike[str] | None = None,
     seeds: Sequence[int] = (0, 1, 2, 3, 4),
-    episodes_per_seed: int = 100,
+    episodes_per_seed: int | None = None,
     benchmark: Mapping[str, Any] | None = None,
 ) -> Path:
     """Evaluate the model in ``models_dir`` with ``sweep`` and write its card (JSON + markdown).
@@ -169,7 +206,8 @@ def write_card(
     ``models_dir``: the shipped models (default, package data) or a run folder of ``train``. The
     JSON holds every number of the card (the test suite recomputes them from the shipped zip),
     including the archive's sha256 that ``carrl.models.load_model`` checks; the markdown is
-    rendered from it. ``benchmark``: the training-speed measurement of
+    rendered from it. ``episodes_per_seed`` defaults to the card's own (``card_episodes``).
+    ``benchmark``: the training-speed measurement of
     ``benchmarks/bench_train.py`` to show (``BENCHMARK_KEYS``), or None for no such section.
     """
     config = get_config(name)
@@ -178,8 +216,8 @@ def write_card(
     model = load_model(paths.model)
     record = json.loads(paths.record.read_text()) if paths.record.is_file() else None
     grid = CARD_EVALUATION[name]
-    df = sweep(card_config(name, paths.model, seeds, episodes_per_seed), cache=False,
-               progress=False)
+    sweep_config = card_config(name, paths.model, seeds, episodes_per_seed)
+    df = sweep(sweep_config, cache=False, progress=False)
     card = {
         "model": paths.model.name,
         "sha256": sha256_file(paths.model),
@@ -191,7 +229,7 @@ def write_card(
             "function": "carrl.evaluate.sweep",
             **grid,
             "seeds": [int(s) for s in seeds],
-            "episodes_per_seed": int(episodes_per_seed),
+            "episodes_per_seed": int(sweep_config.episodes),
             "method": "fast-lin",
             "p": "inf",
             "points": card_points(df),
@@ -224,13 +262,23 @@ def _fmt(stat: dict[str, Any], percent: bool, digits: int) -> str:
     return f"{stat['mean'] * scale:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
 
 
+METRIC_LABELS: dict[str, dict[str, str]] = {
+    "cartpole": {"reached_goal": "balanced 200 %", "collided": "fell %"},
+    "highway": {"reached_goal": "survived 30 s %", "collided": "crashed %", "speed": "speed m/s"},
+}
+"""Column headers of a domain's card table where they differ from ``_DEFAULT_LABELS``."""
+_DEFAULT_LABELS = {"reward": "reward", "reached_goal": "goal %", "collided": "collision %"}
+
+
 def _table(
-    points: list[dict[str, Any]], metrics: Sequence[str], percent: set[str], cartpole: bool
+    points: list[dict[str, Any]], metrics: Sequence[str], percent: set[str], env: str
 ) -> list[str]:
-    goal, collision = ("balanced 200 %", "fell %") if cartpole else ("goal %", "collision %")
+    labels = {**_DEFAULT_LABELS, **METRIC_LABELS.get(env, {})}
+    cartpole = env == "cartpole"
     lines = [
-        f"| perturbation | magnitude | eps | opponent | n | reward | {goal} | {collision} |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| perturbation | magnitude | eps | opponent | n | "
+        + " | ".join(labels.get(m, m) for m in metrics) + " |",
+        "| --- | --- | --- | --- | --- | " + " | ".join("---" for _ in metrics) + " |",
     ]
     for point in sorted(points, key=lambda p: (p["perturbation"] != "none", p["magnitude"])):
         cells = [
@@ -270,6 +318,8 @@ def _quality_lines(card: dict[str, Any]) -> list[str]:
                 "loss recovered" + ("; paper: 180" if eps == 0.05 else "") + ")."
             )
         return lines
+    if card["config"]["env"] == "highway":
+        return _highway_quality_lines(card)
     paper = "+".join(PAPER_OPPONENTS)
     goal = mean("none", 0, 0, "reached_goal", paper)
     coll = mean("none", 0, 0, "collided", paper)
@@ -288,6 +338,52 @@ def _quality_lines(card: dict[str, Any]) -> list[str]:
         + ", ".join(f"{100 * a:.1f} %" for a in attacked)
         + f"; falls with eps (paper Fig. 3): {mark(falls and attacked[-1] < attacked[0])}.",
     ]
+
+
+HIGHWAY_BAR = {"crashed": 0.15, "speed": 20.0}
+"""Our bar for a competent highway driver: at most 15 % crashes in 30 s, faster than 20 m/s (the
+bottom of highway-fast-v0's rewarded speed range, 20-30 m/s)."""
+
+
+def _highway_quality_lines(card: dict[str, Any]) -> list[str]:
+    """The highway bar (ours): a competent nominal driver, and noise that hurts it."""
+    nominal = find_point(card, "none", 0, 0)
+    crash, speed = nominal["collided"], nominal["speed"]
+    ok = crash["mean"] <= HIGHWAY_BAR["crashed"] and speed["mean"] > HIGHWAY_BAR["speed"]
+    lines = [
+        f"- Nominal crash rate {_fmt(crash, True, 1)} % (<= {100 * HIGHWAY_BAR['crashed']:.0f} %) "
+        f"and mean speed {_fmt(speed, False, 1)} m/s (> {HIGHWAY_BAR['speed']:.0f} m/s): "
+        f"{'met' if ok else '**not met**'}.",
+    ]
+    for sigma in card["evaluation"]["perturbations"].get("uniform", []):
+        noisy = find_point(card, "uniform", sigma, 0)["collided"]
+        verdict = "above" if noisy["ci95"][0] > crash["ci95"][1] else "not clearly above"
+        lines.append(
+            f"- Uniform noise of {sigma:g} m on the other cars' sensed x and y: crash rate "
+            f"{_fmt(noisy, True, 1)} %, {verdict} the nominal interval."
+        )
+    return lines
+
+
+_RATES = {"highway": "survival and crash rates"}
+_DOMAIN_TEXT = {
+    "collision-avoidance": (
+        " The paper's own test cases (seed file k, its first cases in order, the other agent's "
+        "policy cycling with the case index). Noise and attacks move the other agent's sensed "
+        "position (`carrl.envs.SENSED_POSITION`: `p_par`, `p_orth`, and the gap "
+        "`dist_to_other` recomputed from them); CARRL's `eps` is the assumed position error "
+        "in metres."
+    ),
+    "highway": (
+        " Ours, beyond the paper: episode e of seed s is the highway-env episode of reset seed "
+        "`episode_seed(s, e)`; noise moves the other cars' sensed x and y "
+        "(`carrl.envs.highway.SENSED_POSITIONS`, metres); crashed: the ego car hit another "
+        "car, survived: it drove the 30 s without a crash; speed: the ego car's mean speed. "
+        "The CARRL curves over eps, noise and attacks (5 x 100 episodes per point) are the "
+        "shipped sweep rows of the highway notebook."
+    ),
+}
+"""What a domain's card says about its episodes and perturbations."""
 
 
 def render_card(card: dict[str, Any]) -> str:
@@ -360,7 +456,8 @@ def render_card(card: dict[str, Any]) -> str:
             )
     evaluation = card["evaluation"]
     percent = {"reached_goal", "collided"}
-    cartpole = config["env"] == "cartpole"
+    env = config["env"]
+    metrics = [m for m in (*CARD_METRICS, "speed") if m in evaluation["points"][0]]
     lines += [
         "",
         "## Evaluation",
@@ -368,12 +465,8 @@ def render_card(card: dict[str, Any]) -> str:
         f"`carrl.evaluate.sweep` on the `{evaluation['domain']}` domain, seeds "
         f"{evaluation['seeds']} x {evaluation['episodes_per_seed']} episodes per point, CARRL "
         "with Fast-Lin bounds (the paper's), L_inf ball; `eps = 0` is the nominal DQN. Means "
-        "with 95 % bootstrap intervals; goal and collision rates in %."
-        + ("" if cartpole else " The paper's own test cases (seed file k, its first cases in "
-           "order, the other agent's policy cycling with the case index). Noise and attacks "
-           "move the other agent's sensed position (`carrl.envs.SENSED_POSITION`: `p_par`, "
-           "`p_orth`, and the gap `dist_to_other` recomputed from them); CARRL's `eps` is the "
-           "assumed position error in metres."),
+        f"with 95 % bootstrap intervals; {_RATES.get(env, 'goal and collision rates')} in %."
+        + _DOMAIN_TEXT.get(env, ""),
         "",
     ]
     points = evaluation["points"]
@@ -391,10 +484,10 @@ def render_card(card: dict[str, Any]) -> str:
     multi = len(nominal) > 1
     if multi:
         lines += ["### Nominal DQN, no perturbation, per opponent", ""]
-        lines += _table(nominal, CARD_METRICS, percent, cartpole)
+        lines += _table(nominal, metrics, percent, env)
         lines += ["", "### Perturbations and CARRL", ""]
     shown = {"all", UNBLOCKED, "+".join(PAPER_OPPONENTS)}
-    lines += _table([p for p in points if p["opponent"] in shown], CARD_METRICS, percent, cartpole)
+    lines += _table([p for p in points if p["opponent"] in shown], metrics, percent, env)
     lines += [
         "",
         "Per-opponent rows of every grid point, per-seed means and standard deviations are in "

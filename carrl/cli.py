@@ -4,6 +4,7 @@
     carrl card NAME [--folder DIR] [--benchmark JSON]               evaluate, write the model card
     carrl sweep MODEL --eps 0 0.1 --perturbation fgst:0.23 ...      an evaluation grid to CSV
     carrl record OUT.rrd [--eps 0.1] [--noise 0.2] ...              one episode to a rerun file
+    carrl results NAME [--regenerate --jobs 2 | --episodes K]       shipped sweep rows: verify
 
 Thin on purpose: argument parsing and calls into the package modules, nothing else. Each
 subcommand is one ``_add_*`` function registering its parser and the call it makes.
@@ -29,6 +30,7 @@ from carrl.evaluate import SweepConfig, summarize, sweep
 from carrl.io import atomic_write
 from carrl.models import SHIPPED, load_model
 from carrl.recording import record_rollout
+from carrl.results import RESULTS, StaleResultsError, load_results, ship_results, verify_results
 from carrl.rollouts import rollout
 from carrl.train import CONFIGS, train
 
@@ -89,7 +91,8 @@ def _add_card(commands: argparse._SubParsersAction) -> None:
         "--folder", default=None, help="folder with the model (default: the shipped models)"
     )
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
-    parser.add_argument("--episodes", type=int, default=100, help="episodes per seed and point")
+    parser.add_argument("--episodes", type=int, default=None,
+                        help="episodes per seed and point (default: the card's, 100 or fewer)")
     parser.add_argument(
         "--benchmark",
         default=None,
@@ -225,15 +228,43 @@ def _record(args: argparse.Namespace) -> None:
     print(f"{episode.outcome} after {steps} steps against {episode.opponent} -> {path}")
 
 
+def _add_results(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "results",
+        help="verify (or regenerate) a shipped table of sweep rows",
+        description="Check a shipped result table (carrl/data/results) against the current code "
+        "by recomputing its first episodes at every grid point, or regenerate it in full "
+        "(--regenerate: 5 seeds x 100 episodes per point; about an hour on two cores for "
+        "highway).",
+    )
+    parser.add_argument("name", choices=sorted(RESULTS), help="result table")
+    parser.add_argument("--regenerate", action="store_true",
+                        help="recompute every row and write the table into the package data")
+    parser.add_argument("--jobs", type=int, default=1, help="joblib worker processes")
+    parser.add_argument("--episodes", type=int, default=1,
+                        help="verify: episodes per seed and grid point to recompute")
+    parser.set_defaults(run=_results)
+
+
+def _results(args: argparse.Namespace) -> None:
+    if args.regenerate:
+        path = ship_results(args.name, n_jobs=args.jobs)
+        print(f"{len(load_results(args.name)[0])} rows -> {path}")
+        return
+    fresh = verify_results(args.name, episodes=args.episodes, n_jobs=args.jobs)
+    print(f"{args.name}: {len(fresh)} recomputed rows equal the shipped ones")
+
+
 REGISTRARS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_train,
     _add_card,
     _add_sweep,
     _add_record,
+    _add_results,
 ]
 """One function per subcommand, in ``--help`` order; more commands (tune, study) go here."""
 
-USER_ERRORS = (ValueError, FileNotFoundError, PermissionError)
+USER_ERRORS = (ValueError, FileNotFoundError, PermissionError, StaleResultsError)
 """Errors that report bad input or a missing file: shown as one line, not a traceback."""
 
 

@@ -165,6 +165,7 @@ _METRIC_LABELS = {
     "certified_rate": ("certified decisions (%)", 100.0),
     "reward": ("reward per episode", 1.0),
     "steps": ("episode length (steps)", 1.0),
+    "speed": ("mean speed (m/s)", 1.0),
 }
 _KIND_LABELS = {"fgst": "FGST attack", "pgd": "PGD attack", "uniform": "uniform noise",
                 "none": "no perturbation"}

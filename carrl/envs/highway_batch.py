@@ -57,7 +57,9 @@ class HighwayBatch:
     reward, terminated, truncated, info)``, arrays of length N, with ``info``: ``collided`` (the
     ego car crashed), ``reached_goal`` (it drove to the time limit without a crash),
     ``timed_out`` (always False: surviving to the limit is this domain's goal), ``speed`` (the ego
-    speed in m/s after this step, NaN for episodes not stepped) and ``episode_step``.
+    speed in m/s after this step, NaN for episodes not stepped), ``episode_step`` and
+    ``vehicles`` ``(N, 21, 3)``: every car's world ``x, y`` (metres) and heading (rad) after this
+    step, the ego car first (for pictures and recordings; ``start_vehicles`` holds them at reset).
     """
 
     def __init__(self, keys: Sequence[Any], *, config: dict[str, Any] | None = None) -> None:
@@ -86,7 +88,14 @@ class HighwayBatch:
         self.timed_out = np.zeros(self.n, dtype=bool)
         self.episode_step = np.zeros(self.n, dtype=np.int64)
         self.speed_sum = np.zeros(self.n)
+        self.start_vehicles = self.vehicles()
         return self._obs.copy()
+
+    def vehicles(self) -> np.ndarray:
+        """``(N, 21, 3)``: world ``x, y`` (m) and heading (rad) of every car, the ego car first."""
+        self._require_reset()
+        return np.array([[(*v.position, v.heading) for v in env.unwrapped.road.vehicles]
+                         for env in self.envs], dtype=np.float64)
 
     @property
     def done(self) -> np.ndarray:
@@ -132,6 +141,7 @@ class HighwayBatch:
             "timed_out": self.timed_out.copy(),
             "speed": speed,
             "episode_step": self.episode_step.copy(),
+            "vehicles": self.vehicles(),
         }
         return obs.copy(), reward, self.collided.copy(), self.reached_goal.copy(), info_out
 

@@ -1,0 +1,277 @@
+"""Shipped sweep results: rows too slow to recompute in a notebook, shipped and verified.
+
+The highway sweeps take about an hour on two cores (highway-env steps ~50 times per second), so
+their rows ship as package data, ``carrl/data/results/<name>.parquet``, with a JSON sidecar that
+records what made them: every sweep's cache key (its config, the network's and the model file's
+sha256, the code's digest), the package version and the git commit. A shipped table must never
+outlive the code that made it, so it is checked twice:
+
+- ``load_results`` (cheap, every read): the parquet is the file the sidecar describes, the shipped
+  model is the one the rows were computed with, and the grid is the one ``RESULTS`` defines now;
+- ``verify_results`` (live): a subset of the rows (the first episodes of the seeds, every grid
+  point or the chosen perturbation kinds) is recomputed with the current code and compared with
+  the shipped rows.
+
+Either raises ``StaleResultsError`` naming the command that regenerates the table
+(``carrl results NAME --regenerate``; ``ship_results`` in Python).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+import carrl
+from carrl.evaluate import SweepConfig, cache_key, sweep
+from carrl.io import PACKAGE_ROOT, atomic_write, atomic_write_text, ensure_writable, sha256_file
+from carrl.models import MODELS_DIR, load_model, shipped
+from carrl.networks import q_network
+
+__all__ = [
+    "RESULTS",
+    "RESULTS_DIR",
+    "ShippedResults",
+    "StaleResultsError",
+    "load_results",
+    "regenerate_command",
+    "ship_results",
+    "verify_results",
+]
+
+RESULTS_DIR = MODELS_DIR.parent / "results"
+"""The shipped result tables and their sidecars (package data, ``carrl/data/results``)."""
+KEY_COLUMNS = ("sweep", "perturbation", "magnitude", "eps", "seed", "episode")
+"""What identifies a row: the sweep's label, its grid point and the episode key."""
+
+
+class StaleResultsError(RuntimeError):
+    """A shipped result table does not match the code, model or grid that should have made it."""
+
+
+@dataclass(frozen=True)
+class ShippedResults:
+    """One shipped table: its shipped model and labelled sweeps over seeds x episodes.
+
+    ``sweeps`` maps a label to the ``SweepConfig`` keywords other than ``model``, ``seeds`` and
+    ``episodes`` (e.g. ``domain``, ``eps``, ``perturbations``, ``eps_scale``).
+    """
+
+    name: str
+    model: str
+    sweeps: Mapping[str, Mapping[str, Any]]
+    seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    episodes: int = 100
+    notes: str = field(default="", repr=False)
+
+    def configs(self, seeds: Sequence[int] | None = None,
+                episodes: int | None = None) -> dict[str, SweepConfig]:
+        """The validated sweeps by label (the full table's, or a subset of seeds x episodes)."""
+        return {
+            label: SweepConfig(self.model, seeds=tuple(self.seeds if seeds is None else seeds),
+                               episodes=self.episodes if episodes is None else episodes,
+                               **kwargs)
+            for label, kwargs in self.sweeps.items()
+        }
+
+    @property
+    def parquet(self) -> Path:
+        return RESULTS_DIR / f"{self.name}.parquet"
+
+    @property
+    def sidecar(self) -> Path:
+        return RESULTS_DIR / f"{self.name}.json"
+
+
+# Sensor errors (metres) of the highway domain: 8 components, (x, y) of each of the 4 other cars.
+_HIGHWAY_PERTURBATIONS = {
+    "none": [0.0],
+    "uniform": [1.0, 2.0, 4.0],
+    "fgst": [1.0],
+    "pgd": [1.0],
+}
+RESULTS: dict[str, ShippedResults] = {
+    "highway": ShippedResults(
+        name="highway",
+        model="highway",
+        sweeps={
+            "scalar": {"domain": "highway", "eps": (0.0, 0.25, 0.5, 1.0),
+                       "perturbations": _HIGHWAY_PERTURBATIONS},
+            "lateral/4": {"domain": "highway", "eps": (0.5, 1.0, 2.0),
+                          "perturbations": _HIGHWAY_PERTURBATIONS,
+                          "eps_scale": (1.0, 0.25) * 4},
+        },
+        notes="CARRL on the shipped highway DQN: scalar eps (the same metres on x and y) and "
+              "per-component eps (lateral a quarter of the longitudinal), under no perturbation, "
+              "uniform noise, FGST and PGD on the other cars' sensed positions.",
+    ),
+}
+"""The shipped tables by name (the notebook of the highway domain renders ``"highway"``)."""
+
+
+def _spec(name: str) -> ShippedResults:
+    if not isinstance(name, str) or name not in RESULTS:
+        raise ValueError(f"unknown shipped results {name!r}; known: {sorted(RESULTS)}")
+    return RESULTS[name]
+
+
+def regenerate_command(name: str) -> str:
+    """The shell command that recomputes and ships table ``name``."""
+    return f"carrl results {name} --regenerate --jobs 2"
+
+
+def _stale(name: str, problem: str) -> StaleResultsError:
+    return StaleResultsError(f"the shipped {name!r} results are stale: {problem}; regenerate "
+                             f"them with `{regenerate_command(name)}` (about an hour on two "
+                             "cores), then commit carrl/data/results/")
+
+
+def _git(*args: str) -> str | None:
+    try:
+        out = subprocess.run(["git", "-C", str(PACKAGE_ROOT), *args], capture_output=True,
+                             text=True, timeout=10, check=True)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip()
+
+
+def _provenance() -> dict[str, Any]:
+    """Package version and, in a git checkout, the commit and whether the tree had edits."""
+    commit = _git("rev-parse", "HEAD")
+    status = _git("status", "--porcelain", "--untracked-files=no") if commit else None
+    return {"carrl_version": carrl.__version__, "git_commit": commit,
+            "git_dirty": None if status is None else bool(status)}
+
+
+def _grid(config: SweepConfig) -> dict[str, Any]:
+    """A sweep's configuration as JSON (what the rows' grid is), without seeds and episodes."""
+    key = cache_key(config, q_network(load_model(config.model)))["config"]
+    return {k: v for k, v in key.items() if k not in ("seeds", "episodes")}
+
+
+def _rows(configs: Mapping[str, SweepConfig], **sweep_kwargs: Any) -> pd.DataFrame:
+    frames = []
+    for label, config in configs.items():
+        df = sweep(config, progress=False, **sweep_kwargs)
+        df.insert(0, "sweep", label)
+        frames.append(df)
+    return pd.concat(frames, ignore_index=True)
+
+
+def ship_results(name: str, *, n_jobs: int = 1, backend: str | None = None,
+                 folder: str | Path | None = None) -> Path:
+    """Run table ``name``'s sweeps in full and write its parquet and sidecar; return the parquet.
+
+    ``folder``: where to write (default: the package data, ``RESULTS_DIR``, which must be
+    writable: a checkout). ``n_jobs``/``backend`` go to ``carrl.evaluate.sweep``.
+    """
+    spec = _spec(name)
+    out = ensure_writable(RESULTS_DIR if folder is None else folder)
+    configs = spec.configs()
+    model_file = shipped(spec.model).files().model
+    df = _rows(configs, n_jobs=n_jobs, backend=backend, cache=False)
+    parquet = out / spec.parquet.name
+    atomic_write(parquet, lambda tmp: df.to_parquet(tmp, index=False))
+    net = q_network(load_model(spec.model))
+    sidecar = {
+        "name": name,
+        "notes": spec.notes,
+        "model": spec.model,
+        "model_sha256": sha256_file(model_file),
+        "seeds": list(spec.seeds),
+        "episodes": spec.episodes,
+        "grids": {label: _grid(c) for label, c in configs.items()},
+        "cache_keys": {label: cache_key(c, net) for label, c in configs.items()},
+        "rows": len(df),
+        "columns": list(df.columns),
+        "parquet_sha256": sha256_file(parquet),
+        "command": regenerate_command(name),
+        **_provenance(),
+    }
+    atomic_write_text(out / spec.sidecar.name, json.dumps(sidecar, indent=1) + "\n")
+    return parquet
+
+
+def load_results(name: str, folder: str | Path | None = None) -> tuple[pd.DataFrame, dict]:
+    """The shipped rows of table ``name`` and their sidecar, checked (module docstring).
+
+    Raises ``StaleResultsError`` when a file is missing, the parquet is not the sidecar's, the
+    shipped model changed or the grid in ``RESULTS`` differs from the one the rows were made on.
+    """
+    spec = _spec(name)
+    root = RESULTS_DIR if folder is None else Path(folder)
+    parquet, sidecar_path = root / spec.parquet.name, root / spec.sidecar.name
+    if not parquet.is_file() or not sidecar_path.is_file():
+        raise _stale(name, f"{parquet.name} or {sidecar_path.name} is missing from {root}")
+    sidecar = json.loads(sidecar_path.read_text())
+    if sha256_file(parquet) != sidecar.get("parquet_sha256"):
+        raise _stale(name, f"{parquet.name} is not the file its sidecar describes")
+    model_sha = sha256_file(shipped(spec.model).files().model)
+    if model_sha != sidecar.get("model_sha256"):
+        raise _stale(name, f"they were computed with model sha256 {sidecar.get('model_sha256')}, "
+                           f"the shipped {spec.model!r} model is {model_sha}")
+    grids = {label: _grid(c) for label, c in spec.configs().items()}
+    if grids != sidecar.get("grids") or [sidecar.get("seeds"), sidecar.get("episodes")] != \
+            [list(spec.seeds), spec.episodes]:
+        raise _stale(name, "the grid defined in carrl.results.RESULTS differs from theirs")
+    df = pd.read_parquet(parquet)
+    if len(df) != sidecar.get("rows") or list(df.columns) != sidecar.get("columns"):
+        raise _stale(name, "rows or columns differ from the sidecar")
+    return df, sidecar
+
+
+def _differences(shipped_rows: pd.DataFrame, fresh: pd.DataFrame) -> list[str]:
+    """Rows of ``fresh`` absent from or different in ``shipped_rows`` (one line each)."""
+    keys = list(KEY_COLUMNS)
+    merged = fresh.merge(shipped_rows, on=keys, how="left", suffixes=("", "_shipped"),
+                         indicator=True)
+    problems = [f"row {dict(zip(keys, r, strict=True))} is not in the shipped table"
+                for r in merged.loc[merged["_merge"] != "both", keys].itertuples(index=False)]
+    merged = merged[merged["_merge"] == "both"]
+    for column in fresh.columns:
+        if column in keys:
+            continue
+        new, old = merged[column].to_numpy(), merged[f"{column}_shipped"].to_numpy()
+        if new.dtype.kind == "f":
+            same = np.isclose(new, old.astype(np.float64), rtol=1e-9, atol=1e-12, equal_nan=True)
+        else:
+            same = new == old
+        for i in np.flatnonzero(~same):
+            row = merged.iloc[i]
+            problems.append(f"{column} of {dict((k, row[k]) for k in keys)}: recomputed "
+                            f"{new[i]!r}, shipped {old[i]!r}")
+    return problems
+
+
+def verify_results(name: str, *, episodes: int = 1, seeds: Sequence[int] | None = None,
+                   kinds: Sequence[str] | None = None, n_jobs: int = 1,
+                   shipped_rows: pd.DataFrame | None = None) -> pd.DataFrame:
+    """Recompute a subset of table ``name`` live and compare it with the shipped rows.
+
+    The subset: episodes ``0 .. episodes - 1`` of ``seeds`` (default: every seed of the table)
+    at every grid point, or only at the perturbation kinds ``kinds`` (e.g. ``("none", "pgd")``).
+    ``shipped_rows``: the rows to check (default: ``load_results(name)``, itself checked).
+    Returns the recomputed rows; raises ``StaleResultsError`` listing the first differences.
+    """
+    spec = _spec(name)
+    rows = load_results(name)[0] if shipped_rows is None else shipped_rows
+    configs = spec.configs(seeds=seeds, episodes=episodes)
+    if kinds is not None:
+        known = {k for c in configs.values() for k, _ in c.perturbations}
+        if not kinds or set(kinds) - known:
+            raise ValueError(f"kinds must be a non-empty subset of {sorted(known)}, got {kinds}")
+        configs = {label: c.replace(perturbations=[p for p in c.perturbations if p[0] in kinds])
+                   for label, c in configs.items()}
+    fresh = _rows(configs, n_jobs=n_jobs, cache=False)
+    problems = _differences(rows, fresh)
+    if problems:
+        shown = "; ".join(problems[:3])
+        raise _stale(name, f"{len(problems)} values of the {len(fresh)} recomputed rows differ "
+                           f"from the shipped ones ({shown})")
+    return fresh
