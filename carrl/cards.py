@@ -59,9 +59,9 @@ CARD_EVALUATION: dict[str, dict[str, Any]] = {
         "domain": "highway",
         "eps_values": [0.0],
         "perturbations": {"none": [0.0], "uniform": [2.0]},
-        # 20 episodes per seed (100 per point, not the sweeps' 500): highway-env steps ~50
+        # 10 episodes per seed (50 per point, not the sweeps' 500): highway-env steps ~50
         # times per second, and the test suite recomputes every card number.
-        "episodes_per_seed": 20,
+        "episodes_per_seed": 10,
     },
 }
 """The grid each model card reports (the quality bar's points), run by ``carrl.evaluate.sweep``.

@@ -1,0 +1,233 @@
+# ---
+# jupyter:
+#   jupytext:
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # Beyond the paper: CARRL on highway driving
+#
+# *Our extension; the paper has no driving domain.* The paper's threat is a robot among other
+# agents whose sensed positions are wrong. Here the robot is a car: highway-env's
+# `highway-fast-v0` (3 lanes, 20 IDM-driven cars, one decision per second for 30 s, five
+# meta-actions `LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER`), driven by an SB3 DQN trained on
+# the `Kinematics` observation of the ego car and the 4 nearest cars (presence, x, y, vx, vy).
+# Noise and attacks move **the other cars' sensed x, y** (metres, `SENSED_POSITIONS`), nothing
+# else; CARRL's ball covers exactly those 8 inputs.
+#
+# The observation scales x by 1/200 m and y by 1/12 m, so one metre sideways is 16 times larger
+# an input change than one metre along the road, and a metre sideways is a quarter of a lane.
+# This makes the paper's contribution (ii), a per-dimension ε, concrete: besides the scalar ε
+# (the same metres on x and y) we evaluate ε with the lateral radius a quarter of the
+# longitudinal one.
+#
+# The full-mode rows (5 seeds x 100 episodes per point, about an hour on two cores) ship with
+# the package (`carrl/data/results/highway.parquet`); this page **recomputes a subset of them
+# live** and stops, naming the command that regenerates them, if any row differs.
+
+# %% tags=["parameters"]
+mode: str = "full"  # "smoke", "quick" or "full"
+out_dir: str = "book/_generated"  # figures and recordings go here (from the repo root)
+noise_sigma: float = 2.0  # uniform noise (m) of the trajectory picture and the recording
+
+# %%
+# %matplotlib inline
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+from IPython.display import Markdown, display
+
+from carrl.attacks import UniformNoise
+from carrl.defense import CARRLPolicy
+from carrl.envs.highway import SENSED_POSITIONS
+from carrl.evaluate import summarize
+from carrl.highway_plots import highway_curves, highway_trajectories
+from carrl.highway_recording import record_highway
+from carrl.highway_rollouts import highway_rollout
+from carrl.io import atomic_write_text
+from carrl.models import load_model
+from carrl.plots import save_figure
+from carrl.results import RESULTS, load_results, regenerate_command, verify_results
+
+if mode not in ("smoke", "quick", "full"):
+    raise ValueError(f"unknown mode {mode!r}")
+torch.set_num_threads(1)
+SPEC = RESULTS["highway"]
+# What is recomputed live: the first episode of these seeds, at every grid point of these kinds.
+VERIFY = {
+    "smoke": {"seeds": (0,), "kinds": ("pgd",)},
+    "quick": {"seeds": (0,), "kinds": None},
+    "full": {"seeds": (0, 1), "kinds": None},
+}[mode]
+rows, sidecar = load_results("highway")
+fresh = verify_results("highway", episodes=1, seeds=VERIFY["seeds"], kinds=VERIFY["kinds"],
+                       shipped_rows=rows)
+where = "every grid point" if VERIFY["kinds"] is None else \
+    "the " + ", ".join(VERIFY["kinds"]) + " points"
+display(Markdown(
+    f"Shipped rows: {len(rows):,} episodes from model sha256 `{sidecar['model_sha256'][:12]}`, "
+    f"carrl {sidecar['carrl_version']}, commit `{(sidecar['git_commit'] or 'unknown')[:10]}`. "
+    f"**Verified:** {len(fresh)} of them recomputed now ({mode} mode: the first episode of "
+    f"seed(s) {list(VERIFY['seeds'])} at {where}) are identical. Regenerate all with "
+    f"`{regenerate_command('highway')}`."))
+
+# %% [markdown]
+# ## Crash rate, speed and reward vs ε
+#
+# Rows: no perturbation, uniform noise `U[-σ, σ]` on each sensed coordinate (a fresh draw every
+# decision, the same draws for every ε), FGST and PGD (10 steps) on the nominal network, each
+# bounded by `eps_adv` metres per coordinate. Solid: scalar ε; dashed: ε with the lateral radius
+# a quarter of the longitudinal one (x axis: the longitudinal radius). Error bars: 95 %
+# bootstrap intervals over the 500 episodes of each point.
+
+# %%
+LABELS = {"scalar": "eps_y = eps_x", "lateral/4": "eps_y = eps_x / 4"}
+by = ["sweep", "perturbation", "magnitude", "eps"]
+metrics = ["collided", "reward", "speed", "certified_rate", "steps"]
+summary = summarize(rows, by=by, metrics=metrics)
+fig = highway_curves(summary, sweep_labels=LABELS)
+save_figure(fig, out_dir, "09_highway_curves")
+fig
+
+# %% [markdown]
+# ## Crash rate of the DQN vs CARRL's best ε, per perturbation
+#
+# For every perturbation: the nominal DQN (ε = 0) and the ε of each sweep with the lowest mean
+# crash rate, with their 95 % intervals. *Lower* says whether the two intervals are disjoint
+# (the verdict is computed, not typed).
+
+# %%
+def pct(row: pd.Series, m: str = "collided") -> str:
+    return f"{100 * row[f'{m}_mean']:.1f} [{100 * row[f'{m}_lo']:.1f}, {100 * row[f'{m}_hi']:.1f}]"
+
+
+nominal = summary[(summary["sweep"] == "scalar") & (summary["eps"] == 0)].set_index(
+    ["perturbation", "magnitude"])
+table, record_points = [], []
+for (kind, magnitude), dqn in nominal.iterrows():
+    for sweep_name in SPEC.sweeps:
+        cands = summary[(summary["sweep"] == sweep_name) & (summary["perturbation"] == kind)
+                        & (summary["magnitude"] == magnitude) & (summary["eps"] > 0)]
+        best = cands.sort_values(["collided_mean", "eps"]).iloc[0]
+        lower = bool(best["collided_hi"] < dqn["collided_lo"])
+        table.append({
+            "perturbation": kind, "magnitude (m)": magnitude, "CARRL eps": LABELS[sweep_name],
+            "DQN crash %": pct(dqn), "best eps_x (m)": best["eps"],
+            "CARRL crash %": pct(best), "lower": "yes" if lower else "no",
+            "DQN speed": f"{dqn['speed_mean']:.1f}", "CARRL speed": f"{best['speed_mean']:.1f}",
+        })
+        record_points.append({
+            "perturbation": kind, "magnitude": float(magnitude), "sweep": sweep_name,
+            "dqn_crash_rate": float(dqn["collided_mean"]),
+            "dqn_crash_ci95": [float(dqn["collided_lo"]), float(dqn["collided_hi"])],
+            "best_eps": float(best["eps"]), "carrl_crash_rate": float(best["collided_mean"]),
+            "carrl_crash_ci95": [float(best["collided_lo"]), float(best["collided_hi"])],
+            "carrl_lower": lower, "dqn_speed": float(dqn["speed_mean"]),
+            "carrl_speed": float(best["speed_mean"]),
+        })
+display(pd.DataFrame(table))
+
+# %% [markdown]
+# ## Scalar vs per-component ε
+#
+# At the same longitudinal radius, a scalar ε also assumes the cars may be that many metres off
+# sideways: a lateral box of 1 m covers half the gap between two lanes. The per-component ε
+# keeps the lateral box a quarter as wide. Mean crash rate and speed at each radius both sweeps
+# share:
+
+# %%
+shared = sorted(set(summary.loc[summary["sweep"] == "scalar", "eps"])
+                & set(summary.loc[summary["sweep"] == "lateral/4", "eps"]))
+pivot = summary[summary["eps"].isin(shared)].pivot_table(
+    index=["perturbation", "magnitude", "eps"], columns="sweep",
+    values=["collided_mean", "speed_mean"])
+pivot.columns = [f"{LABELS[s]}: {'crash %' if m == 'collided_mean' else 'speed'}"
+                 for m, s in pivot.columns]
+for c in pivot.columns:
+    if "crash" in c:
+        pivot[c] = 100 * pivot[c]
+display(pivot.round(1))
+
+# %% [markdown]
+# ## One episode, the same noise: the DQN vs CARRL
+#
+# An episode where the DQN crashes under uniform noise of σ = `noise_sigma` m and CARRL (the
+# best scalar ε under that noise) does not, found in the shipped rows and driven again here
+# with the same episode key and the same noise draws. Snapshots at the same decisions: where
+# each car really is, where the sensor put the 4 observed ones, and CARRL's ε boxes.
+
+# %%
+model = load_model(SPEC.model)
+noisy = rows[(rows["sweep"] == "scalar") & (rows["perturbation"] == "uniform")
+             & (rows["magnitude"] == noise_sigma)]
+if noisy.empty:
+    raise ValueError(f"no shipped rows for uniform noise sigma={noise_sigma}; shipped: "
+                     f"{sorted(rows.loc[rows.perturbation == 'uniform', 'magnitude'].unique())}")
+point = summary[(summary["sweep"] == "scalar") & (summary["perturbation"] == "uniform")
+                & (summary["magnitude"] == noise_sigma) & (summary["eps"] > 0)]
+eps_pic = float(point.sort_values(["collided_mean", "eps"]).iloc[0]["eps"])
+wide = noisy.pivot_table(index=["seed", "episode"], columns="eps", values="collided")
+chosen = wide[(wide[0.0] == 1) & (wide[eps_pic] == 0)]
+key = chosen.index[0] if len(chosen) else wide.index[0]
+noise = UniformNoise(noise_sigma, SENSED_POSITIONS)
+dqn_ep = highway_rollout(model, [key], noise)[0]
+carrl_ep = highway_rollout(CARRLPolicy(model, eps_pic, sensor=SENSED_POSITIONS), [key], noise)[0]
+for episode, eps in ((dqn_ep, 0.0), (carrl_ep, eps_pic)):  # the replay is the shipped episode
+    shipped_row = noisy[(noisy["seed"] == key[0]) & (noisy["episode"] == key[1])
+                        & (noisy["eps"] == eps)].iloc[0]
+    if (episode.outcome == "crashed") != bool(shipped_row["collided"]) or not np.isclose(
+            episode.reward, shipped_row["reward"]):
+        raise RuntimeError(f"the replayed episode {key} (eps={eps}) differs from the shipped "
+                           f"row; regenerate with `{regenerate_command('highway')}`")
+labels = ["DQN (eps = 0)", f"CARRL eps = {eps_pic:g} m"]
+fig = highway_trajectories([dqn_ep, carrl_ep], labels, n_times=4 if mode == "smoke" else 5)
+save_figure(fig, out_dir, "09_highway_trajectories")
+display(Markdown(f"Episode {key[1]} of seed {key[0]}: the DQN {dqn_ep.outcome} after "
+                 f"{dqn_ep.steps} s, CARRL {carrl_ep.outcome} after {carrl_ep.steps} s."))
+fig
+
+# %% [markdown]
+# ## Recording
+#
+# The same two episodes as one rerun recording (`recordings/09_highway_noise.rrd`; open it
+# with `.venv/bin/rerun FILE.rrd`): for `dqn/` and `carrl/`, the true cars, the sensed
+# positions and CARRL's ε boxes on the road, and per decision each action's nominal Q-value
+# (`q/`) and certified lower bound (`q_lower/`, CARRL only) and the action taken.
+#
+# Download: {download}`09_highway_noise.rrd <recordings/09_highway_noise.rrd>`.
+
+# %%
+recording = record_highway(Path(out_dir) / "recordings" / "09_highway_noise.rrd",
+                           [dqn_ep, carrl_ep], ["dqn", "carrl"])
+display(Markdown(f"`{recording.name}`: {recording.stat().st_size / 1e3:.0f} kB."))
+
+# %%
+nominal_point = summary[(summary["sweep"] == "scalar") & (summary["perturbation"] == "none")
+                        & (summary["eps"] == 0)].iloc[0]
+key_numbers = {
+    "mode": mode,
+    "verified_rows": len(fresh),
+    "shipped_rows": len(rows),
+    "model_sha256": sidecar["model_sha256"],
+    "nominal": {m: {"mean": float(nominal_point[f"{m}_mean"]),
+                    "ci95": [float(nominal_point[f"{m}_lo"]), float(nominal_point[f"{m}_hi"])]}
+                for m in ("collided", "reward", "speed")},
+    "best_eps": record_points,
+    "picture": {"key": [int(k) for k in key], "sigma": noise_sigma, "eps": eps_pic,
+                "dqn": dqn_ep.outcome, "carrl": carrl_ep.outcome},
+}
+atomic_write_text(Path(out_dir) / "records" / "09_highway.json",
+                  json.dumps(key_numbers, indent=1) + "\n")
+display(Markdown(
+    f"Nominal DQN: crash rate {pct(nominal_point)} %, mean speed "
+    f"{nominal_point['speed_mean']:.1f} m/s, reward {nominal_point['reward_mean']:.1f}. "
+    f"Key numbers written to `records/09_highway.json`."))
