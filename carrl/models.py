@@ -1,9 +1,10 @@
 """The shipped DQN models: where their files are, and ``load_model`` with its checks.
 
-The two trained models CARRL defends ship as package data (``carrl/data/models/``, located with
-``importlib.resources``), each beside its model card. A shipped model is only loaded when its
-file is the one the card describes: the card's sha256 is checked on every load, so a model
-retrained over the shipped one (``carrl train NAME --ship``) cannot be used with a stale card.
+The trained models CARRL defends (the paper's two, and our highway driver) ship as package data
+(``carrl/data/models/``, located with ``importlib.resources``), each beside its model card. A
+shipped model is only loaded when its file is the one the card describes: the card's sha256 is
+checked on every load, so a model retrained over the shipped one (``carrl train NAME --ship``)
+cannot be used with a stale card.
 
 The file names of one model (archive, training log and record, card) are defined here once
 (``ModelFiles``); training and the cards write them, this module reads them.
@@ -98,6 +99,7 @@ SHIPPED: dict[str, ShippedModel] = {
     "collision-avoidance": ShippedModel(
         "collision-avoidance", "collision_avoidance_dqn", "carrl/CollisionAvoidance-v0"
     ),
+    "highway": ShippedModel("highway", "highway_dqn", "carrl/Highway-v0"),  # ours
 }
 """The shipped models by name."""
 

@@ -174,7 +174,7 @@ CONFIGS: dict[str, TrainConfig] = {
     "highway": TrainConfig(
         name="highway",
         env="highway",
-        stem="highway_dqn",
+        stem=SHIPPED["highway"].stem,
         net_arch=(256, 256),
         total_timesteps=80_000,
         # highway-env's documented DQN baseline (scripts/sb3_highway_dqn.py), 80k steps, with the

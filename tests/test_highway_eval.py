@@ -118,7 +118,8 @@ def test_noise_is_the_episode_stream_in_metres(net) -> None:
         idx = np.flatnonzero(rec.active[t])
         true = rec.true_obs[t, idx].astype(np.float64)
         expected = noise.errors(true, idx, t) * np.repeat(true[:, list(PRESENCE)] > 0.5, 2, 1)
-        got = (rec.observed_obs[t, idx, list(OTHER_POSITIONS)] - true[:, list(OTHER_POSITIONS)])
+        moved = list(OTHER_POSITIONS)
+        got = rec.observed_obs[t][idx][:, moved] - true[:, moved]
         np.testing.assert_allclose(got / SCALE, expected, atol=2e-4)
 
 
