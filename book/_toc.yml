@@ -7,7 +7,10 @@ parts:
       - file: environment
   - caption: Results
     chapters:
-      - glob: _generated/[0-9][0-9]_*
+      - glob: _generated/0[1-8]_*
+  - caption: Beyond the paper (ours)
+    chapters:
+      - file: _generated/09_highway
   - caption: Using the artefact
     chapters:
       - file: reproducing

@@ -21,7 +21,7 @@ SOURCES = build_book.notebook_sources()
 
 
 def test_every_notebook_is_found() -> None:
-    assert len(SOURCES) == 8, [path.name for path in SOURCES]
+    assert len(SOURCES) == 9, [path.name for path in SOURCES]
 
 
 @pytest.mark.notebook
