@@ -22,7 +22,7 @@ export CARRL_CACHE_DIR    ?= $(CACHE)/carrl
 # multi-threaded OpenBLAS made GA3C-CADRL's forward pass 300x slower, measured).
 export OPENBLAS_NUM_THREADS ?= 1
 
-.PHONY: env test lint book figures train ship bench clean
+.PHONY: env test lint book figures train ship ship-highway bench clean
 
 env: $(STAMP)
 
@@ -83,6 +83,13 @@ ship: $(STAMP)
 	$(PY) benchmarks/bench_train.py --json $(CACHE)/bench_train.json
 	$(PY) -m carrl card cartpole
 	$(PY) -m carrl card collision-avoidance --benchmark $(CACHE)/bench_train.json
+
+# Our highway driver (beyond the paper; hours on a shared 2-core machine): retrain it over the
+# shipped model, re-card it, and regenerate its shipped sweep rows (carrl/data/results) on 2 cores.
+ship-highway: $(STAMP)
+	$(PY) -m carrl train highway --ship
+	$(PY) -m carrl card highway
+	$(PY) -m carrl results highway --regenerate --jobs 2
 
 # Speed claims, each measured side by side in one run (see each script's docstring).
 bench: $(STAMP)
