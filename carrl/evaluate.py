@@ -131,7 +131,10 @@ class SweepConfig:
       ``eps_scale``: one multiplier per sensor error component, for a per-dimension (vector)
       ``eps = eps * eps_scale`` (the paper's contribution ii).
     - ``perturbations``: ``{"uniform": [sigma...], "fgst": [eps_adv...], "pgd": [...],
-      "none": [0]}`` or ``[(kind, magnitude), ...]``, in the sensor's units.
+      "none": [0]}`` or ``[(kind, magnitude), ...]``, in the sensor's units;
+      ``magnitude_scale``: one multiplier per sensor error component, for errors of different
+      size per component (``sigma * magnitude_scale``; e.g. a sensor more precise across the
+      road than along it), the counterpart of ``eps_scale``.
     - ``seeds`` x ``episodes``: episode keys ``(s, e)``; the paper's protocol is 5 x 100.
     - ``sensor``: the domain's sensor model by name (default: its perturbation model).
     - ``method``: ``"fast-lin"`` (the paper's), ``"crown"`` or ``"ibp"``; ``p``: the ball's norm.
@@ -153,6 +156,7 @@ class SweepConfig:
     p: float = math.inf
     eps_scale: Sequence[float] | None = None
     env: Mapping[str, Any] | tuple = ()
+    magnitude_scale: Sequence[float] | None = None
     pgd_steps: int = 10
     pgd_step_size: float | None = None
 
@@ -175,12 +179,13 @@ class SweepConfig:
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; expected one of {METHODS}")
         set_(self, "p", check_p(self.p))
-        if self.eps_scale is not None:
-            scale = tuple(_number("eps_scale", v) for v in self.eps_scale)
-            if len(scale) != sensor.k:
-                raise ValueError(f"eps_scale needs {sensor.k} values (one per error component "
-                                 f"of sensor {sensor.name!r}), got {len(scale)}")
-            set_(self, "eps_scale", scale)
+        for name in ("eps_scale", "magnitude_scale"):
+            if getattr(self, name) is not None:
+                scale = tuple(_number(name, v) for v in getattr(self, name))
+                if len(scale) != sensor.k:
+                    raise ValueError(f"{name} needs {sensor.k} values (one per error component "
+                                     f"of sensor {sensor.name!r}), got {len(scale)}")
+                set_(self, name, scale)
         set_(self, "env", tuple(sorted(domain.check_options(dict(self.env)).items())))
         if isinstance(self.pgd_steps, bool) or not isinstance(self.pgd_steps, int) or \
                 self.pgd_steps < 1:
@@ -235,6 +240,8 @@ def cache_key(config: SweepConfig, net: torch.nn.Module) -> dict[str, Any]:
     fields = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
     fields["model"] = str(config.model) if file is not None else "<object>"
     fields["p"] = "inf" if config.p == math.inf else config.p
+    if fields["magnitude_scale"] is None:  # keys of sweeps without it stay what they were
+        del fields["magnitude_scale"]
     return {
         "format": SWEEP_FORMAT,
         "config": json.loads(json.dumps(fields, default=list)),
@@ -304,7 +311,9 @@ def _run_block(config: SweepConfig, kind: str, magnitude: float, seed: int) -> p
     eps = np.repeat(np.asarray(config.eps, dtype=np.float64), n_ep)
     scale = np.ones(sensor.k) if config.eps_scale is None else np.asarray(config.eps_scale)
     policy = CARRLPolicy(net, 0.0, sensor=sensor, p=config.p, method=config.method)
-    perturbation = make_perturbation(kind, magnitude, sensor, net=net, seed=0,
+    size = magnitude if config.magnitude_scale is None else \
+        magnitude * np.asarray(config.magnitude_scale)  # per error component
+    perturbation = make_perturbation(kind, size, sensor, net=net, seed=0,
                                      pgd_steps=config.pgd_steps,
                                      pgd_step_size=config.pgd_step_size)
     result = run_episodes(env, policy, perturbation, eps=eps[:, None] * scale[None, :],

@@ -89,27 +89,34 @@ class ShippedResults:
         return RESULTS_DIR / f"{self.name}.json"
 
 
-# Sensor errors (metres) of the highway domain: 8 components, (x, y) of each of the 4 other cars.
-_HIGHWAY_PERTURBATIONS = {
-    "none": [0.0],
-    "uniform": [1.0, 2.0, 4.0],
-    "fgst": [1.0],
-    "pgd": [1.0],
-}
+# Sensor errors in metres on the (x, y) of each of the 4 other cars (8 components). "iso": the
+# same error bound along and across the road, CARRL with a scalar eps. "aniso": errors across the
+# road a quarter of those along it (a camera: range is the hard part), CARRL with a scalar eps (it
+# must be the larger bound on both axes to cover the error) or the per-component eps that covers
+# the error exactly.
+_QUARTER_ACROSS = (1.0, 0.25) * 4
+_ANISO = {"domain": "highway", "magnitude_scale": _QUARTER_ACROSS}
 RESULTS: dict[str, ShippedResults] = {
     "highway": ShippedResults(
         name="highway",
         model="highway",
         sweeps={
-            "scalar": {"domain": "highway", "eps": (0.0, 0.25, 0.5, 1.0),
-                       "perturbations": _HIGHWAY_PERTURBATIONS},
-            "lateral/4": {"domain": "highway", "eps": (0.5, 1.0, 2.0),
-                          "perturbations": _HIGHWAY_PERTURBATIONS,
-                          "eps_scale": (1.0, 0.25) * 4},
+            "iso": {"domain": "highway", "eps": (0.0, 1.0, 2.0),
+                    "perturbations": {"none": [0.0], "uniform": [2.0, 4.0], "fgst": [1.0],
+                                      "pgd": [1.0]}},
+            "aniso/dqn": {**_ANISO, "eps": (0.0,),
+                          "perturbations": {"uniform": [4.0], "pgd": [4.0]}},
+            "aniso/scalar": {**_ANISO, "eps": (4.0,),
+                             "perturbations": {"none": [0.0], "uniform": [4.0], "pgd": [4.0]}},
+            "aniso/per-component": {**_ANISO, "eps": (4.0,), "eps_scale": _QUARTER_ACROSS,
+                                    "perturbations": {"none": [0.0], "uniform": [4.0],
+                                                      "pgd": [4.0]}},
         },
-        notes="CARRL on the shipped highway DQN: scalar eps (the same metres on x and y) and "
-              "per-component eps (lateral a quarter of the longitudinal), under no perturbation, "
-              "uniform noise, FGST and PGD on the other cars' sensed positions.",
+        notes="CARRL on the shipped highway DQN. iso: sensor errors bounded by the same metres "
+              "along and across the road (no perturbation, uniform noise of 2 and 4 m, FGST and "
+              "PGD of 1 m), CARRL with eps 0 (the DQN), 1 and 2 m. aniso: errors across the "
+              "road a quarter of those along it (uniform noise and PGD of 4 m along, 1 m "
+              "across), CARRL with the scalar eps of 4 m or the per-component eps (4 m, 1 m).",
     ),
 }
 """The shipped tables by name (the notebook of the highway domain renders ``"highway"``)."""
@@ -267,7 +274,8 @@ def verify_results(name: str, *, episodes: int = 1, seeds: Sequence[int] | None 
         if not kinds or set(kinds) - known:
             raise ValueError(f"kinds must be a non-empty subset of {sorted(known)}, got {kinds}")
         configs = {label: c.replace(perturbations=[p for p in c.perturbations if p[0] in kinds])
-                   for label, c in configs.items()}
+                   for label, c in configs.items()
+                   if any(p[0] in kinds for p in c.perturbations)}
     fresh = _rows(configs, n_jobs=n_jobs, cache=False)
     problems = _differences(rows, fresh)
     if problems:

@@ -23,9 +23,13 @@
 #
 # The observation scales x by 1/200 m and y by 1/12 m, so one metre sideways is 16 times larger
 # an input change than one metre along the road, and a metre sideways is a quarter of a lane.
-# This makes the paper's contribution (ii), a per-dimension ε, concrete: besides the scalar ε
-# (the same metres on x and y) we evaluate ε with the lateral radius a quarter of the
-# longitudinal one.
+# This makes the paper's contribution (ii), a per-dimension ε, concrete. Two settings:
+#
+# - **iso**: sensor errors bounded by the same metres along (x) and across (y) the road; CARRL
+#   with a scalar ε (metres on both axes);
+# - **aniso**: a sensor four times more precise across the road than along it (a camera: range
+#   is the hard part), errors of 4 m along and 1 m across. To cover them a scalar ε must be 4 m
+#   on both axes; the per-component ε = (4 m, 1 m) covers exactly the error the sensor makes.
 #
 # The full-mode rows (5 seeds x 100 episodes per point, about an hour on two cores) ship with
 # the package (`carrl/data/results/highway.parquet`); this page **recomputes a subset of them
@@ -34,7 +38,7 @@
 # %% tags=["parameters"]
 mode: str = "full"  # "smoke", "quick" or "full"
 out_dir: str = "book/_generated"  # figures and recordings go here (from the repo root)
-noise_sigma: float = 2.0  # uniform noise (m) of the trajectory picture and the recording
+noise_sigma: float = 4.0  # uniform noise (m, iso) of the trajectory picture and the recording
 
 # %%
 # %matplotlib inline
@@ -81,98 +85,112 @@ display(Markdown(
     f"`{regenerate_command('highway')}`."))
 
 # %% [markdown]
-# ## Crash rate, speed and reward vs ε
+# ## Crash rate, speed and reward vs ε (iso)
 #
 # Rows: no perturbation, uniform noise `U[-σ, σ]` on each sensed coordinate (a fresh draw every
 # decision, the same draws for every ε), FGST and PGD (10 steps) on the nominal network, each
-# bounded by `eps_adv` metres per coordinate. Solid: scalar ε; dashed: ε with the lateral radius
-# a quarter of the longitudinal one (x axis: the longitudinal radius). Error bars: 95 %
-# bootstrap intervals over the 500 episodes of each point.
+# bounded by `eps_adv` metres per coordinate. Error bars: 95 % bootstrap intervals over the 500
+# episodes of each point.
 
 # %%
-LABELS = {"scalar": "eps_y = eps_x", "lateral/4": "eps_y = eps_x / 4"}
 by = ["sweep", "perturbation", "magnitude", "eps"]
 metrics = ["collided", "reward", "speed", "certified_rate", "steps"]
 summary = summarize(rows, by=by, metrics=metrics)
-fig = highway_curves(summary, sweep_labels=LABELS)
+iso = summary[summary["sweep"] == "iso"]
+fig = highway_curves(iso, sweep_labels={"iso": "scalar eps"})
 save_figure(fig, out_dir, "09_highway_curves")
 fig
 
 # %% [markdown]
-# ## Crash rate of the DQN vs CARRL's best ε, per perturbation
+# ## Crash rate of the DQN vs CARRL's best ε, per perturbation (iso)
 #
-# For every perturbation: the nominal DQN (ε = 0) and the ε of each sweep with the lowest mean
-# crash rate, with their 95 % intervals. *Lower* says whether the two intervals are disjoint
-# (the verdict is computed, not typed).
+# For every perturbation: the nominal DQN (ε = 0) and the ε with the lowest mean crash rate,
+# with their 95 % intervals. *Lower* says whether the two intervals are disjoint (computed, not
+# typed).
 
 # %%
 def pct(row: pd.Series, m: str = "collided") -> str:
     return f"{100 * row[f'{m}_mean']:.1f} [{100 * row[f'{m}_lo']:.1f}, {100 * row[f'{m}_hi']:.1f}]"
 
 
-nominal = summary[(summary["sweep"] == "scalar") & (summary["eps"] == 0)].set_index(
-    ["perturbation", "magnitude"])
 table, record_points = [], []
-for (kind, magnitude), dqn in nominal.iterrows():
-    for sweep_name in SPEC.sweeps:
-        cands = summary[(summary["sweep"] == sweep_name) & (summary["perturbation"] == kind)
-                        & (summary["magnitude"] == magnitude) & (summary["eps"] > 0)]
-        best = cands.sort_values(["collided_mean", "eps"]).iloc[0]
-        lower = bool(best["collided_hi"] < dqn["collided_lo"])
-        table.append({
-            "perturbation": kind, "magnitude (m)": magnitude, "CARRL eps": LABELS[sweep_name],
-            "DQN crash %": pct(dqn), "best eps_x (m)": best["eps"],
-            "CARRL crash %": pct(best), "lower": "yes" if lower else "no",
-            "DQN speed": f"{dqn['speed_mean']:.1f}", "CARRL speed": f"{best['speed_mean']:.1f}",
-        })
-        record_points.append({
-            "perturbation": kind, "magnitude": float(magnitude), "sweep": sweep_name,
-            "dqn_crash_rate": float(dqn["collided_mean"]),
-            "dqn_crash_ci95": [float(dqn["collided_lo"]), float(dqn["collided_hi"])],
-            "best_eps": float(best["eps"]), "carrl_crash_rate": float(best["collided_mean"]),
-            "carrl_crash_ci95": [float(best["collided_lo"]), float(best["collided_hi"])],
-            "carrl_lower": lower, "dqn_speed": float(dqn["speed_mean"]),
-            "carrl_speed": float(best["speed_mean"]),
-        })
+for (kind, magnitude), point in iso.groupby(["perturbation", "magnitude"], sort=False):
+    dqn = point[point["eps"] == 0].iloc[0]
+    best = point[point["eps"] > 0].sort_values(["collided_mean", "eps"]).iloc[0]
+    lower = bool(best["collided_hi"] < dqn["collided_lo"])
+    table.append({
+        "perturbation": kind, "magnitude (m)": magnitude, "DQN crash %": pct(dqn),
+        "best eps (m)": best["eps"], "CARRL crash %": pct(best), "lower": "yes" if lower else "no",
+        "DQN speed": round(dqn["speed_mean"], 1), "CARRL speed": round(best["speed_mean"], 1),
+        "DQN reward": round(dqn["reward_mean"], 1), "CARRL reward": round(best["reward_mean"], 1),
+    })
+    record_points.append({
+        "perturbation": kind, "magnitude": float(magnitude),
+        "dqn_crash_rate": float(dqn["collided_mean"]),
+        "dqn_crash_ci95": [float(dqn["collided_lo"]), float(dqn["collided_hi"])],
+        "best_eps": float(best["eps"]), "carrl_crash_rate": float(best["collided_mean"]),
+        "carrl_crash_ci95": [float(best["collided_lo"]), float(best["collided_hi"])],
+        "carrl_lower": lower, "dqn_speed": float(dqn["speed_mean"]),
+        "carrl_speed": float(best["speed_mean"]),
+    })
 display(pd.DataFrame(table))
 
 # %% [markdown]
-# ## Scalar vs per-component ε
+# ## Scalar vs per-component ε (aniso)
 #
-# At the same longitudinal radius, a scalar ε also assumes the cars may be that many metres off
-# sideways: a lateral box of 1 m covers half the gap between two lanes. The per-component ε
-# keeps the lateral box a quarter as wide. Mean crash rate and speed at each radius both sweeps
-# share:
+# Errors of up to 4 m along the road and 1 m across it. The scalar ε of 4 m covers them but also
+# assumes every car may be 4 m off sideways (a lane); the per-component ε (4 m, 1 m) covers
+# exactly what the sensor gets wrong. Crash rate, speed, reward and the fraction of certified
+# decisions, with 95 % intervals:
 
 # %%
-shared = sorted(set(summary.loc[summary["sweep"] == "scalar", "eps"])
-                & set(summary.loc[summary["sweep"] == "lateral/4", "eps"]))
-pivot = summary[summary["eps"].isin(shared)].pivot_table(
-    index=["perturbation", "magnitude", "eps"], columns="sweep",
-    values=["collided_mean", "speed_mean"])
-pivot.columns = [f"{LABELS[s]}: {'crash %' if m == 'collided_mean' else 'speed'}"
-                 for m, s in pivot.columns]
-for c in pivot.columns:
-    if "crash" in c:
-        pivot[c] = 100 * pivot[c]
-display(pivot.round(1))
+ANISO = {"aniso/dqn": "DQN (eps 0)", "aniso/scalar": "CARRL, scalar eps 4 m",
+         "aniso/per-component": "CARRL, eps (4 m, 1 m)"}
+aniso = summary[summary["sweep"].isin(list(ANISO))].copy()
+aniso["policy"] = aniso["sweep"].map(ANISO)
+aniso_table = pd.DataFrame({
+    "perturbation": aniso["perturbation"], "policy": aniso["policy"],
+    "crash %": [pct(r) for _, r in aniso.iterrows()],
+    "speed (m/s)": [f"{r['speed_mean']:.1f} [{r['speed_lo']:.1f}, {r['speed_hi']:.1f}]"
+                    for _, r in aniso.iterrows()],
+    "reward": aniso["reward_mean"].round(1),
+    "certified %": (100 * aniso["certified_rate_mean"]).round(1),
+}).sort_values(["perturbation", "policy"])
+display(aniso_table.set_index(["perturbation", "policy"]))
+aniso_at = aniso.set_index(["perturbation", "sweep"])
+aniso_record = {f"{k}|{s}": {"crash_rate": float(r["collided_mean"]),
+                             "crash_ci95": [float(r["collided_lo"]), float(r["collided_hi"])],
+                             "speed": float(r["speed_mean"]), "reward": float(r["reward_mean"])}
+                for (k, s), r in aniso_at.iterrows()}
+verdicts = []
+for kind in ("uniform", "pgd"):
+    dqn, sc, pc = (aniso_at.loc[(kind, s)] for s in ANISO)
+    verdicts.append(
+        f"- {kind}: the per-component ε crashes in {100 * pc['collided_mean']:.1f} % (DQN "
+        f"{100 * dqn['collided_mean']:.1f} %, scalar {100 * sc['collided_mean']:.1f} %) at "
+        f"{pc['speed_mean']:.1f} m/s (scalar {sc['speed_mean']:.1f} m/s): "
+        + ("safer than the DQN" if pc["collided_hi"] < dqn["collided_lo"] else
+           "not clearly safer than the DQN")
+        + ", and " + ("faster than the scalar ε" if pc["speed_lo"] > sc["speed_hi"] else
+                      "not clearly faster than the scalar ε") + ".")
+display(Markdown("\n".join(verdicts)))
 
 # %% [markdown]
 # ## One episode, the same noise: the DQN vs CARRL
 #
-# An episode where the DQN crashes under uniform noise of σ = `noise_sigma` m and CARRL (the
-# best scalar ε under that noise) does not, found in the shipped rows and driven again here
+# An episode where the DQN crashes under uniform noise of σ = `noise_sigma` m (iso) and CARRL
+# (the best ε under that noise) does not, found in the shipped rows and driven again here
 # with the same episode key and the same noise draws. Snapshots at the same decisions: where
 # each car really is, where the sensor put the 4 observed ones, and CARRL's ε boxes.
 
 # %%
 model = load_model(SPEC.model)
-noisy = rows[(rows["sweep"] == "scalar") & (rows["perturbation"] == "uniform")
+noisy = rows[(rows["sweep"] == "iso") & (rows["perturbation"] == "uniform")
              & (rows["magnitude"] == noise_sigma)]
 if noisy.empty:
     raise ValueError(f"no shipped rows for uniform noise sigma={noise_sigma}; shipped: "
                      f"{sorted(rows.loc[rows.perturbation == 'uniform', 'magnitude'].unique())}")
-point = summary[(summary["sweep"] == "scalar") & (summary["perturbation"] == "uniform")
+point = summary[(summary["sweep"] == "iso") & (summary["perturbation"] == "uniform")
                 & (summary["magnitude"] == noise_sigma) & (summary["eps"] > 0)]
 eps_pic = float(point.sort_values(["collided_mean", "eps"]).iloc[0]["eps"])
 wide = noisy.pivot_table(index=["seed", "episode"], columns="eps", values="collided")
@@ -211,7 +229,7 @@ recording = record_highway(Path(out_dir) / "recordings" / "09_highway_noise.rrd"
 display(Markdown(f"`{recording.name}`: {recording.stat().st_size / 1e3:.0f} kB."))
 
 # %%
-nominal_point = summary[(summary["sweep"] == "scalar") & (summary["perturbation"] == "none")
+nominal_point = summary[(summary["sweep"] == "iso") & (summary["perturbation"] == "none")
                         & (summary["eps"] == 0)].iloc[0]
 key_numbers = {
     "mode": mode,
@@ -222,6 +240,7 @@ key_numbers = {
                     "ci95": [float(nominal_point[f"{m}_lo"]), float(nominal_point[f"{m}_hi"])]}
                 for m in ("collided", "reward", "speed")},
     "best_eps": record_points,
+    "aniso": aniso_record,
     "picture": {"key": [int(k) for k in key], "sigma": noise_sigma, "eps": eps_pic,
                 "dqn": dqn_ep.outcome, "carrl": carrl_ep.outcome},
 }

@@ -23,6 +23,7 @@ from carrl.envs import MIXED_CYCLE, SENSED_POSITION, blocked_goal, paper_cases
 from carrl.envs.cartpole import initial_states
 from carrl.evaluate import SweepConfig, sweep
 from carrl.models import load_model
+from carrl.networks import q_network
 
 torch.set_num_threads(1)
 CA = "carrl/CollisionAvoidance-v0"
@@ -249,6 +250,8 @@ def test_cartpole_sweep_matches_gymnasium(tiny_cartpole) -> None:
         {"sensor": "magic"},
         {"domain": "pendulum"},
         {"eps_scale": (1.0,)},
+        {"magnitude_scale": (1.0, 1.0, 1.0)},
+        {"magnitude_scale": (1.0, -1.0)},
         {"p": 3},
     ],
 )
@@ -291,6 +294,25 @@ def test_vector_eps_scales_each_error_component() -> None:
     zero = sweep(config(net, eps=(0.5,), eps_scale=(0.0, 0.0)), cache=False)
     nominal = sweep(config(net, eps=(0.0,)), cache=False)
     pd.testing.assert_frame_equal(zero.drop(columns="eps"), nominal.drop(columns="eps"))
+
+
+def test_magnitude_scale_sizes_each_error_component() -> None:
+    """Noise of sigma * (1, 0) moves p_par only: its rows differ from the isotropic sigma's and
+    from no noise; without a perturbation the scale changes nothing; old cache keys are kept."""
+    net = q_network(load_model("collision-avoidance"))
+    iso = config(net, eps=(0.0,), perturbations={"uniform": [0.5]}, episodes=10)
+    along = iso.replace(magnitude_scale=(1.0, 0.0))
+    rows_along = sweep(along, cache=False)
+    assert not rows_along.equals(sweep(iso, cache=False))
+    assert rows_along["magnitude"].eq(0.5).all()  # the row names the sweep's magnitude
+    assert "magnitude_scale" not in ev.cache_key(iso, net)["config"]
+    assert ev.cache_key(along, net)["config"]["magnitude_scale"] == [1.0, 0.0]
+    none = sweep(iso.replace(perturbations={"none": [0.0]}, magnitude_scale=(1.0, 0.0)),
+                 cache=False)
+    pd.testing.assert_frame_equal(none, sweep(iso.replace(perturbations={"none": [0.0]}),
+                                              cache=False))
+    assert not rows_along.drop(columns=["perturbation", "magnitude"]).equals(
+        none.drop(columns=["perturbation", "magnitude"]))
 
 
 def synthetic() -> pd.DataFrame:

@@ -220,7 +220,8 @@ def test_verification_passes_and_catches_a_tampered_row(shipped_rows) -> None:
     rows, _ = shipped_rows
     fresh = R.verify_results("highway", episodes=1, seeds=(0,), kinds=("none",),
                              shipped_rows=rows)
-    assert len(fresh) == sum(len(s["eps"]) for s in R.RESULTS["highway"].sweeps.values())
+    with_none = [s for s in R.RESULTS["highway"].sweeps.values() if "none" in s["perturbations"]]
+    assert len(fresh) == sum(len(s["eps"]) for s in with_none)
     tampered = rows.copy()
     hit = (tampered["perturbation"] == "none") & (tampered["seed"] == 0) \
         & (tampered["episode"] == 0) & (tampered["eps"] == tampered["eps"].max())
@@ -248,7 +249,7 @@ def test_load_refuses_edited_files(tmp_path: Path, monkeypatch: pytest.MonkeyPat
     with pytest.raises(R.StaleResultsError, match="model sha256"):
         R.load_results("highway", folder)
     bad = json.loads(json.dumps(sidecar))
-    bad["grids"]["scalar"]["eps"] = [0.0]
+    bad["grids"]["iso"]["eps"] = [0.0]
     sidecar_path.write_text(json.dumps(bad))
     with pytest.raises(R.StaleResultsError, match="grid"):
         R.load_results("highway", folder)
