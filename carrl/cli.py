@@ -4,7 +4,7 @@
     carrl card NAME [--folder DIR] [--benchmark JSON]               evaluate, write the model card
     carrl sweep MODEL --eps 0 0.1 --perturbation fgst:0.23 ...      an evaluation grid to CSV
     carrl record OUT.rrd [--eps 0.1] [--noise 0.2] ...              one episode to a rerun file
-    carrl results NAME [--regenerate --jobs 2 | --episodes K]       shipped sweep rows: verify
+    carrl results NAME [--regenerate --jobs 2 | --kinds none ...]   verify shipped sweep rows
 
 Thin on purpose: argument parsing and calls into the package modules, nothing else. Each
 subcommand is one ``_add_*`` function registering its parser and the call it makes.
@@ -243,6 +243,10 @@ def _add_results(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--jobs", type=int, default=1, help="joblib worker processes")
     parser.add_argument("--episodes", type=int, default=1,
                         help="verify: episodes per seed and grid point to recompute")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0],
+                        help="verify: the seeds whose first episodes are recomputed")
+    parser.add_argument("--kinds", nargs="+", default=None,
+                        help="verify: only these perturbation kinds (default: every point)")
     parser.set_defaults(run=_results)
 
 
@@ -251,7 +255,8 @@ def _results(args: argparse.Namespace) -> None:
         path = ship_results(args.name, n_jobs=args.jobs)
         print(f"{len(load_results(args.name)[0])} rows -> {path}")
         return
-    fresh = verify_results(args.name, episodes=args.episodes, n_jobs=args.jobs)
+    fresh = verify_results(args.name, episodes=args.episodes, seeds=args.seeds,
+                           kinds=args.kinds, n_jobs=args.jobs)
     print(f"{args.name}: {len(fresh)} recomputed rows equal the shipped ones")
 
 

@@ -40,7 +40,8 @@ def test_card_describes_the_shipped_file(name: str) -> None:
     assert "issue" not in markdown.lower()
     assert files.log.is_file()
     assert card["evaluation"]["seeds"] == [0, 1, 2, 3, 4]
-    assert card["evaluation"]["episodes_per_seed"] == 100
+    assert card["evaluation"]["episodes_per_seed"] == C.card_episodes(name)
+    assert C.card_episodes(name) == (10 if name == "highway" else 100)  # highway: 50 per point
 
 
 @pytest.mark.parametrize("name", NAMES)

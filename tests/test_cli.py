@@ -186,3 +186,13 @@ def test_record_the_dqn(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
     entities = {chunk.entity_path for chunk in rrc.RrdReader(path).stream().to_chunks()}
     assert "/world/eps_box" not in entities and not any("q_lower" in e for e in entities)
     assert main(["record", str(path), "--case", "-1"]) == 2
+
+
+# ---------------------------------------------------------------------------- results
+
+
+def test_results_verifies_the_shipped_rows(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["results", "highway", "--kinds", "none"]) == 0
+    assert "recomputed rows equal the shipped ones" in capsys.readouterr().out
+    assert main(["results", "highway", "--kinds", "gauss"]) == 2
+    assert "kinds must be" in capsys.readouterr().err
