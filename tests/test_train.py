@@ -93,6 +93,23 @@ def test_selection_keeps_the_best_scoring_checkpoint(tmp_path: Path) -> None:
     assert T.selection_score(model, config, config.select_episodes) == record["best_score"]
 
 
+def test_highway_selection_scores_held_out_greedy_episodes(tmp_path: Path) -> None:
+    """The highway config trains (a few dozen steps) and keeps its best-scoring checkpoint; the
+    score is the mean greedy reward of the held-out episodes (SELECTION_SEED, 0..n-1)."""
+    base = T.get_config("highway")
+    config = replace(base, dqn={**base.dqn, "learning_starts": 10}, select_every=20,
+                     select_episodes=2)
+    result = T.train(config, seed=0, steps=40, out=tmp_path)
+    record = json.loads(result.record_path.read_text())
+    assert record["config"]["net_arch"] == [256, 256] and record["total_timesteps"] == 40
+    selection = record["selection"]
+    assert [step for step, _ in selection["history"]] == [20, 40]
+    model = load_model(result.model_path)
+    score = T.selection_score(model, config, 2)
+    assert score == selection["best_score"] == max(s for _, s in selection["history"])
+    assert 0 < score <= 30  # at most 1 per decision, 30 decisions
+
+
 def test_no_sb3_tmp_folder(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     """SB3 makes /tmp/SB3-<time> per learn() unless its logger is replaced; ours is."""
     fake_tmp = tmp_path / "tmp"
