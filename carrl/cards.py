@@ -499,8 +499,10 @@ def render_card(card: dict[str, Any]) -> str:
         "## Reproduce",
         "",
         "```bash",
-        f"carrl train {config['name']}           # a run into the user cache (make train)",
-        f"carrl train {config['name']} --ship    # retrain over the shipped model (make ship)",
+        f"carrl train {config['name']}           # a run into the user cache"
+        + ("" if env == "highway" else " (make train)"),
+        f"carrl train {config['name']} --ship    # retrain over the shipped model ("
+        + ("make ship-highway" if env == "highway" else "make ship") + ")",
         f"carrl card {config['name']}            # re-evaluates and rewrites this card",
         "```",
         "",

@@ -23,6 +23,7 @@ from carrl.plots import _KIND_LABELS, _MAGNITUDE_SYMBOL, _METRIC_LABELS, AGENT_C
 __all__ = ["highway_curves", "highway_trajectories", "snapshot_times"]
 
 _EGO, _OTHER = AGENT_COLORS
+_LABELS = {**_METRIC_LABELS, "collided": ("crashes (% of episodes)", 100.0)}
 
 
 def _car(ax, xy: np.ndarray, color: str, alpha: float, fill: bool = True) -> None:
@@ -118,8 +119,9 @@ def highway_curves(
     metrics: Sequence[str] = ("collided", "speed", "reward"),
     *,
     sweep_labels: Mapping[str, str] | None = None,
+    xlabel: str = "CARRL eps (m)",
 ) -> Figure:
-    """Metrics vs CARRL's (longitudinal) eps: rows ``kinds``, columns ``metrics``.
+    """Metrics vs CARRL's eps: rows ``kinds``, columns ``metrics``.
 
     ``summary``: ``carrl.evaluate.summarize(rows, by=("sweep", "perturbation", "magnitude",
     "eps"))`` of the shipped highway rows. One line per sweep and magnitude (solid: the first
@@ -145,7 +147,7 @@ def highway_curves(
             colors = sns.color_palette("rocket_r", len(magnitudes) + 1)[1:]
             for col, metric in enumerate(metrics):
                 ax = axes[row, col]
-                label, scale = _METRIC_LABELS.get(metric, (metric, 1.0))
+                label, scale = _LABELS.get(metric, (metric, 1.0))
                 for color, magnitude in zip(colors, magnitudes, strict=True):
                     for i, sweep in enumerate(sweeps):
                         line = rows[(rows["magnitude"] == magnitude)
@@ -160,7 +162,7 @@ def highway_curves(
                         ax.errorbar(line["eps"] * (1 + 0.02 * i), mean, yerr=err, color=color,
                                     ls="-" if i == 0 else "--", marker="o" if i == 0 else "s",
                                     ms=4, capsize=2, label=text)
-                ax.set_xlabel("CARRL eps, longitudinal (m)")
+                ax.set_xlabel(xlabel)
                 ax.set_ylabel(label)
                 ax.set_title(f"({next(letters)}) {label.split(' (')[0]}, "
                              f"{_KIND_LABELS.get(kind, kind)}", fontsize="medium")

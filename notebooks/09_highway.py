@@ -97,7 +97,8 @@ by = ["sweep", "perturbation", "magnitude", "eps"]
 metrics = ["collided", "reward", "speed", "certified_rate", "steps"]
 summary = summarize(rows, by=by, metrics=metrics)
 iso = summary[summary["sweep"] == "iso"]
-fig = highway_curves(iso, sweep_labels={"iso": "scalar eps"})
+fig = highway_curves(iso, sweep_labels={"iso": "scalar eps"},
+                     xlabel="CARRL eps (m, along and across the road)")
 save_figure(fig, out_dir, "09_highway_curves")
 fig
 
