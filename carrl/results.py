@@ -156,9 +156,9 @@ def _provenance() -> dict[str, Any]:
             "git_dirty": None if status is None else bool(status)}
 
 
-def _grid(config: SweepConfig) -> dict[str, Any]:
+def _grid(config: SweepConfig, net: Any) -> dict[str, Any]:
     """A sweep's configuration as JSON (what the rows' grid is), without seeds and episodes."""
-    key = cache_key(config, q_network(load_model(config.model)))["config"]
+    key = cache_key(config, net)["config"]
     return {k: v for k, v in key.items() if k not in ("seeds", "episodes")}
 
 
@@ -175,14 +175,16 @@ def ship_results(name: str, *, n_jobs: int = 1, backend: str | None = None,
                  folder: str | Path | None = None) -> Path:
     """Run table ``name``'s sweeps in full and write its parquet and sidecar; return the parquet.
 
-    ``folder``: where to write (default: the package data, ``RESULTS_DIR``, which must be
-    writable: a checkout). ``n_jobs``/``backend`` go to ``carrl.evaluate.sweep``.
+    Each sweep goes through the per-user sweep cache (keyed by config, model and code), so an
+    interrupted regeneration resumes at the last finished sweep. ``folder``: where to write
+    (default: the package data, ``RESULTS_DIR``, which must be writable: a checkout).
+    ``n_jobs``/``backend`` go to ``carrl.evaluate.sweep``.
     """
     spec = _spec(name)
     out = ensure_writable(RESULTS_DIR if folder is None else folder)
     configs = spec.configs()
     model_file = shipped(spec.model).files().model
-    df = _rows(configs, n_jobs=n_jobs, backend=backend, cache=False)
+    df = _rows(configs, n_jobs=n_jobs, backend=backend)  # cached per sweep: a rerun resumes
     parquet = out / spec.parquet.name
     atomic_write(parquet, lambda tmp: df.to_parquet(tmp, index=False))
     net = q_network(load_model(spec.model))
@@ -193,7 +195,7 @@ def ship_results(name: str, *, n_jobs: int = 1, backend: str | None = None,
         "model_sha256": sha256_file(model_file),
         "seeds": list(spec.seeds),
         "episodes": spec.episodes,
-        "grids": {label: _grid(c) for label, c in configs.items()},
+        "grids": {label: _grid(c, net) for label, c in configs.items()},
         "cache_keys": {label: cache_key(c, net) for label, c in configs.items()},
         "rows": len(df),
         "columns": list(df.columns),
@@ -223,7 +225,8 @@ def load_results(name: str, folder: str | Path | None = None) -> tuple[pd.DataFr
     if model_sha != sidecar.get("model_sha256"):
         raise _stale(name, f"they were computed with model sha256 {sidecar.get('model_sha256')}, "
                            f"the shipped {spec.model!r} model is {model_sha}")
-    grids = {label: _grid(c) for label, c in spec.configs().items()}
+    net = q_network(load_model(spec.model))
+    grids = {label: _grid(c, net) for label, c in spec.configs().items()}
     if grids != sidecar.get("grids") or [sidecar.get("seeds"), sidecar.get("episodes")] != \
             [list(spec.seeds), spec.episodes]:
         raise _stale(name, "the grid defined in carrl.results.RESULTS differs from theirs")
