@@ -273,11 +273,13 @@ def test_ship_results_writes_a_verifiable_table(tmp_path: Path, monkeypatch) -> 
                    "env": {"duration": 3}}})
     monkeypatch.setitem(R.RESULTS, "tiny", tiny)
     monkeypatch.setattr(R, "RESULTS_DIR", tmp_path)
+    monkeypatch.setenv("CARRL_CACHE_DIR", str(tmp_path / "cache"))  # the sweeps' cache
     path = R.ship_results("tiny")
     rows, sidecar = R.load_results("tiny")
     assert path == tmp_path / "tiny.parquet" and len(rows) == 4
     assert sidecar["carrl_version"] and sidecar["cache_keys"]["scalar"]["source_sha256"]
     assert list(rows.columns[:2]) == ["sweep", "domain"]
+    assert list((tmp_path / "cache" / "sweeps").glob("*.parquet"))  # a rerun would resume
     R.verify_results("tiny", episodes=2)
 
 
