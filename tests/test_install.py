@@ -30,6 +30,7 @@ from carrl.cli import main
 from carrl.envs import SENSED_POSITION
 from carrl.evaluate import SweepConfig, sweep
 from carrl.models import MODELS_DIR, load_model
+from carrl.results import load_results
 
 model = load_model("collision-avoidance")
 env = gym.make("carrl/CollisionAvoidance-v0", opponent="orca")
@@ -38,7 +39,9 @@ b = q_bounds(model, obs, SENSED_POSITION.radius(obs[None], 0.1, float("inf")))
 df = sweep(SweepConfig("collision-avoidance", eps=(0.0, 0.1), seeds=(0,), episodes=2,
                        env={"opponent": "noncoop"}), progress=False)
 rc = main(["record", sys.argv[1], "--eps", "0.1", "--noise", "0.1", "--opponent", "noncoop"])
+shipped_rows = len(load_results("highway")[0])
 print(json.dumps({"file": carrl.__file__, "models": str(MODELS_DIR), "rows": len(df), "rc": rc,
+                  "shipped_rows": shipped_rows,
                   "sound": bool((b.lower <= b.upper).all()), "shape": list(b.lower.shape)}))
 """
 
@@ -74,9 +77,11 @@ def test_installed_package_runs_from_elsewhere_and_writes_nothing_into_itself(
     installed: Path, tmp_path: Path
 ) -> None:
     package = installed / "carrl"
-    for name in ("cartpole_dqn", "collision_avoidance_dqn"):
+    for name in ("cartpole_dqn", "collision_avoidance_dqn", "highway_dqn"):
         for suffix in (".zip", ".json", ".md", "_training.json", "_training_log.csv"):
             assert (package / "data" / "models" / f"{name}{suffix}").is_file()
+    for suffix in (".parquet", ".json"):  # the shipped highway sweep rows and their sidecar
+        assert (package / "data" / "results" / f"highway{suffix}").is_file()
     before = _snapshot(package)
     elsewhere, cache = tmp_path / "elsewhere", tmp_path / "cache"
     elsewhere.mkdir()
@@ -98,7 +103,7 @@ def test_installed_package_runs_from_elsewhere_and_writes_nothing_into_itself(
     assert Path(result["file"]).resolve().is_relative_to(installed.resolve())
     assert Path(result["models"]).resolve() == (package / "data" / "models").resolve()
     assert result["sound"] and result["shape"] == [1, 11]
-    assert result["rows"] == 4 and result["rc"] == 0
+    assert result["rows"] == 4 and result["rc"] == 0 and result["shipped_rows"] > 0
     assert recording.is_file() and recording.stat().st_size > 0
     assert list(cache.rglob("*.parquet")), "the sweep cache went elsewhere than CARRL_CACHE_DIR"
     assert _snapshot(package) == before
