@@ -58,7 +58,7 @@ CARD_EVALUATION: dict[str, dict[str, Any]] = {
     "highway": {
         "domain": "highway",
         "eps_values": [0.0],
-        "perturbations": {"none": [0.0], "uniform": [2.0]},
+        "perturbations": {"none": [0.0], "uniform": [4.0]},
         # 10 episodes per seed (50 per point, not the sweeps' 500): highway-env steps ~50
         # times per second, and the test suite recomputes every card number.
         "episodes_per_seed": 10,

@@ -176,9 +176,8 @@ CONFIGS: dict[str, TrainConfig] = {
         env="highway",
         stem=SHIPPED["highway"].stem,
         net_arch=(256, 256),
-        total_timesteps=80_000,
-        # highway-env's documented DQN baseline (scripts/sb3_highway_dqn.py), 80k steps, with the
-        # exploration decaying over the same 28k steps as in a 40k-step run of the baseline.
+        total_timesteps=40_000,
+        # highway-env's documented DQN baseline (scripts/sb3_highway_dqn.py), 40k steps.
         dqn={
             "learning_rate": 5e-4,
             "buffer_size": 15_000,
@@ -188,16 +187,20 @@ CONFIGS: dict[str, TrainConfig] = {
             "train_freq": 1,
             "gradient_steps": 1,
             "target_update_interval": 50,
-            "exploration_fraction": 0.35,
+            "exploration_fraction": 0.7,
         },
-        select_every=5_000,
-        select_episodes=40,
         notes=(
             "Ours, beyond the paper: carrl/Highway-v0 (highway-fast-v0 with the fixed Kinematics "
             "observation of carrl.envs.highway, 5 cars x presence, x, y, vx, vy, flattened) and "
             "highway-env's documented DQN baseline hyperparameters, for 40,000 steps instead of "
             "the script's 20,000: at 20k the training collision rate (last 100 episodes) was "
-            "still 0.75 and falling, at 40k 0.42 (with 5 % exploration; greedy: 0.11)."
+            "still 0.75 and falling, at 40k 0.42 (with 5 % exploration). No checkpoint "
+            "selection: an 80,000-step run (exploration over the first 28,000 steps) keeping "
+            "the checkpoint with the best mean greedy reward on 40 held-out episodes, scored "
+            "every 5,000 steps (the score rose to 25.2 at 80k, its last checkpoint), drove "
+            "faster, 27.3 m/s, but crashed in 24 % of 50 card episodes: highway-env's reward "
+            "pays for speed more than a crash costs it, so selecting on reward selects speed, "
+            "not safety."
         ),
     ),
 }
@@ -362,7 +365,8 @@ def selection_score(model: DQN, config: TrainConfig, episodes: int) -> float:
     mixed opponent cycle (in the training env's settings), so a checkpoint that reaches goals by
     bumping into others scores low. Highway: mean greedy episode reward (highway-env's own
     objective: per-step speed and lane reward in [0, 1]; a crash ends the episode, forfeiting the
-    rest) on the domain's default episodes ``(SELECTION_SEED, e)``, as trained.
+    rest) on the domain's default episodes ``(SELECTION_SEED, e)``, as trained. (It favours
+    speed over safety, which is why the shipped highway config does not select; see its notes.)
     """
     if config.env == "cartpole":
         return evaluate_greedy(model, config, seeds=(SELECTION_SEED,), episodes=episodes)
