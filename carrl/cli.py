@@ -252,7 +252,7 @@ def _add_results(commands: argparse._SubParsersAction) -> None:
 
 def _results(args: argparse.Namespace) -> None:
     if args.regenerate:
-        path = ship_results(args.name, n_jobs=args.jobs)
+        path = ship_results(args.name, n_jobs=args.jobs, progress=True)
         print(f"{len(load_results(args.name)[0])} rows -> {path}")
         return
     fresh = verify_results(args.name, episodes=args.episodes, seeds=args.seeds,

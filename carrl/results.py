@@ -165,26 +165,27 @@ def _grid(config: SweepConfig, net: Any) -> dict[str, Any]:
 def _rows(configs: Mapping[str, SweepConfig], **sweep_kwargs: Any) -> pd.DataFrame:
     frames = []
     for label, config in configs.items():
-        df = sweep(config, progress=False, **sweep_kwargs)
+        df = sweep(config, **{"progress": False, **sweep_kwargs})
         df.insert(0, "sweep", label)
         frames.append(df)
     return pd.concat(frames, ignore_index=True)
 
 
 def ship_results(name: str, *, n_jobs: int = 1, backend: str | None = None,
-                 folder: str | Path | None = None) -> Path:
+                 folder: str | Path | None = None, progress: bool = False) -> Path:
     """Run table ``name``'s sweeps in full and write its parquet and sidecar; return the parquet.
 
     Each sweep goes through the per-user sweep cache (keyed by config, model and code), so an
     interrupted regeneration resumes at the last finished sweep. ``folder``: where to write
     (default: the package data, ``RESULTS_DIR``, which must be writable: a checkout).
-    ``n_jobs``/``backend`` go to ``carrl.evaluate.sweep``.
+    ``n_jobs``/``backend``/``progress`` (a bar per sweep) go to ``carrl.evaluate.sweep``.
     """
     spec = _spec(name)
     out = ensure_writable(RESULTS_DIR if folder is None else folder)
     configs = spec.configs()
     model_file = shipped(spec.model).files().model
-    df = _rows(configs, n_jobs=n_jobs, backend=backend)  # cached per sweep: a rerun resumes
+    df = _rows(configs, n_jobs=n_jobs, backend=backend,  # cached per sweep: a rerun resumes
+               progress=progress)
     parquet = out / spec.parquet.name
     atomic_write(parquet, lambda tmp: df.to_parquet(tmp, index=False))
     net = q_network(load_model(spec.model))
