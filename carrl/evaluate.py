@@ -156,9 +156,9 @@ class SweepConfig:
     p: float = math.inf
     eps_scale: Sequence[float] | None = None
     env: Mapping[str, Any] | tuple = ()
-    magnitude_scale: Sequence[float] | None = None
     pgd_steps: int = 10
     pgd_step_size: float | None = None
+    magnitude_scale: Sequence[float] | None = None
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
