@@ -196,3 +196,12 @@ def test_results_verifies_the_shipped_rows(capsys: pytest.CaptureFixture[str]) -
     assert "recomputed rows equal the shipped ones" in capsys.readouterr().out
     assert main(["results", "highway", "--kinds", "gauss"]) == 2
     assert "kinds must be" in capsys.readouterr().err
+
+
+def test_sweep_a_highway_model(capsys: pytest.CaptureFixture[str]) -> None:
+    """The shipped highway model names its domain; its rows carry the mean speed."""
+    argv = ["sweep", "highway", "--eps", "0", "1", "--perturbation", "uniform:2", "--seeds", "0",
+            "--episodes", "1", "--no-cache"]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "uniform" in out and out.count("\n") >= 3
