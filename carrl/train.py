@@ -37,6 +37,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
+from carrl.domains import get_domain
 from carrl.envs import ACTIONS, BatchedCollisionAvoidance, CollisionAvoidanceVecEnv, test_cases
 from carrl.envs.cartpole import CARTPOLE_MAX_STEPS, CartPoleBatch
 from carrl.envs.opponent_policies import ORCA_TIME_HORIZON
@@ -207,7 +208,7 @@ CONFIGS: dict[str, TrainConfig] = {
     "highway": TrainConfig(
         name="highway",
         env="highway",
-        stem="highway_dqn",
+        stem=SHIPPED["highway"].stem,
         net_arch=(256, 256),
         total_timesteps=40_000,
         # highway-env's documented DQN baseline (scripts/sb3_highway_dqn.py), 40k steps.
@@ -227,7 +228,13 @@ CONFIGS: dict[str, TrainConfig] = {
             "observation of carrl.envs.highway, 5 cars x presence, x, y, vx, vy, flattened) and "
             "highway-env's documented DQN baseline hyperparameters, for 40,000 steps instead of "
             "the script's 20,000: at 20k the training collision rate (last 100 episodes) was "
-            "still 0.75 and falling, at 40k 0.42 (with 5 % exploration; greedy: 0.11)."
+            "still 0.75 and falling, at 40k 0.42 (with 5 % exploration). No checkpoint "
+            "selection: an 80,000-step run (exploration over the first 28,000 steps) keeping "
+            "the checkpoint with the best mean greedy reward on 40 held-out episodes, scored "
+            "every 5,000 steps (the score rose to 25.2 at 80k, its last checkpoint), drove "
+            "faster, 27.3 m/s, but crashed in 24 % of 50 card episodes: highway-env's reward "
+            "pays for speed more than a crash costs it, so selecting on reward selects speed, "
+            "not safety."
         ),
     ),
 }
@@ -390,7 +397,10 @@ def selection_score(model: DQN, config: TrainConfig, episodes: int) -> float:
 
     CartPole: mean episode reward. Collision avoidance: goal rate minus collision rate over the
     mixed opponent cycle (in the training env's settings), so a checkpoint that reaches goals by
-    bumping into others scores low.
+    bumping into others scores low. Highway: mean greedy episode reward (highway-env's own
+    objective: per-step speed and lane reward in [0, 1]; a crash ends the episode, forfeiting the
+    rest) on the domain's default episodes ``(SELECTION_SEED, e)``, as trained. (It favours
+    speed over safety, which is why the shipped highway config does not select; see its notes.)
     """
     if config.env == "cartpole":
         return evaluate_greedy(model, config, seeds=(SELECTION_SEED,), episodes=episodes)
@@ -400,6 +410,16 @@ def selection_score(model: DQN, config: TrainConfig, episodes: int) -> float:
         env = BatchedCollisionAvoidance(cases, "mixed", orca_time_horizon=horizon)
         result = run_episodes(env, model, default_action=len(ACTIONS) // 2)
         return float(result.reached_goal.mean() - result.collided.mean())
+    if config.env == "highway":
+        domain = get_domain("highway")
+        keys = np.arange(episodes)
+        batch, _ = domain.make_batch(np.full(episodes, SELECTION_SEED), keys,
+                                     domain.check_options({}))
+        try:
+            return float(run_episodes(batch, model, default_action=domain.default_action)
+                         .reward.mean())
+        finally:
+            batch.close()
     raise ValueError(f"no selection score for env {config.env!r}")
 
 

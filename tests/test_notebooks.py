@@ -227,7 +227,7 @@ RECORD_CHECKS: dict[str, Callable[[dict, list[dict], Path], None]] = {
 
 
 def test_every_notebook_is_found() -> None:
-    assert len(SOURCES) == 8, [path.name for path in SOURCES]
+    assert len(SOURCES) == 9, [path.name for path in SOURCES]
 
 
 @pytest.mark.notebook
