@@ -9,8 +9,13 @@ push towards the less sensitive action. Two numbers per network measure that:
   ``asymmetry`` = the larger over the smaller (1 = symmetric);
 - ``action_gap``: the median of ``|Q_0(s) - Q_1(s)|`` over the same states.
 
-Nominal states are those the greedy network visits in clean episodes of the validation seeds
-(the sweep's initial states, ``default_rng(seed)``), never the evaluation seeds.
+Two state sets, both on the validation seeds (the sweep's initial states, ``default_rng(seed)``),
+never the evaluation seeds: ``nominal_states``, what the greedy network visits in clean episodes,
+and ``noisy_states``, what it *observes* in episodes under uniform noise, where CARRL decides.
+The noisy observations lie farther out, where a 2 x 4 ReLU network's gradients are larger, so
+the two sets give different magnitudes (several times larger on noisy observations).
+``carrl_switches`` measures the push itself: how often CARRL's action at ``eps`` differs from the
+greedy one on a state set, and how often such a switch goes to the less sensitive action.
 """
 
 from __future__ import annotations
@@ -22,10 +27,14 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from carrl.attacks import UniformNoise
+from carrl.defense import CARRLPolicy
+from carrl.envs.cartpole import CARTPOLE_SENSOR, CartPoleBatch, initial_states
+from carrl.episodes import run_episodes
 from carrl.networks import q_network
-from carrl.validation import VALIDATION_SEEDS
+from carrl.validation import NOISE_SIGMA, VALIDATION_SEEDS, check_seeds
 
-__all__ = ["diagnose", "input_gradients", "nominal_states"]
+__all__ = ["carrl_switches", "diagnose", "input_gradients", "noisy_states", "nominal_states"]
 
 MAX_STEPS = 200  # the paper's CartPole episode cap
 
@@ -62,6 +71,52 @@ def nominal_states(
     finally:
         env.close()
     return np.asarray(states, dtype=np.float32)
+
+
+def noisy_states(
+    net: Any, sigma: float = NOISE_SIGMA, seeds: Sequence[int] = VALIDATION_SEEDS,
+    episodes_per_seed: int = 20,
+) -> np.ndarray:
+    """Observations ``(n, 4)`` the greedy network acts on under uniform noise ``sigma``.
+
+    The sweep's episodes of the validation seeds (initial states and noise streams keyed by
+    ``(seed, episode)``), played by the nominal DQN; every decision's observed (noisy) input.
+    """
+    if not isinstance(episodes_per_seed, int | np.integer) or episodes_per_seed < 1:
+        raise ValueError(f"episodes_per_seed must be a positive int, got {episodes_per_seed!r}")
+    if isinstance(sigma, bool) or not isinstance(sigma, int | float) or not sigma > 0:
+        raise ValueError(f"sigma must be a positive number, got {sigma!r}")
+    seeds = check_seeds(seeds)
+    episodes = np.arange(int(episodes_per_seed))
+    keys = np.array([(s, e) for s in seeds for e in episodes])
+    env = CartPoleBatch(np.concatenate([initial_states(s, episodes) for s in seeds]))
+    result = run_episodes(env, CARRLPolicy(net, 0.0), UniformNoise(sigma, CARTPOLE_SENSOR),
+                          keys=keys, record=True)
+    record = result.record
+    return np.asarray(record.observed_obs[record.active], dtype=np.float32)
+
+
+def carrl_switches(net: Any, states: np.ndarray, eps: float,
+                   sensitivity: Sequence[float]) -> dict[str, float]:
+    """How CARRL at ``eps`` (Fast-Lin, scalar, all four observations) changes greedy decisions.
+
+    ``switch_rate``: share of ``states`` where CARRL's action differs from the greedy one;
+    ``switch_to_less_sensitive``: among those, the share where CARRL picks the action whose
+    Q-value is the less input-sensitive (``sensitivity``, one value per action, as
+    ``diagnose`` returns it); NaN without any switch.
+    """
+    policy = CARRLPolicy(net, eps, sensor=CARTPOLE_SENSOR)
+    greedy = policy.q_values(states).argmax(axis=1)
+    robust = policy.decide(states).actions
+    switched = robust != greedy
+    if len(sensitivity) != policy.n_actions:
+        raise ValueError(f"sensitivity needs {policy.n_actions} values, got {len(sensitivity)}")
+    calm = int(np.argmin(sensitivity))
+    return {
+        "switch_rate": float(switched.mean()),
+        "switch_to_less_sensitive": float(np.mean(robust[switched] == calm))
+        if switched.any() else float("nan"),
+    }
 
 
 def input_gradients(net: Any, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

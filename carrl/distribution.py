@@ -24,6 +24,7 @@ import pandas as pd
 from scipy import stats
 
 __all__ = [
+    "POINT_COLUMNS",
     "RESULT_COLUMNS",
     "distribution_summary",
     "json_records",
@@ -37,6 +38,8 @@ __all__ = [
 RESULT_COLUMNS = (
     "seed", "perturbation", "eps_kind", "eps", "reward_mean", "reward_lo", "reward_hi"
 )
+POINT_COLUMNS = ("magnitude", "n", "balanced")
+"""Optional per-point columns (not network constants): never carried into per-network rows."""
 EPS_KINDS = ("scalar", "scaled")
 
 
@@ -75,7 +78,7 @@ def recovery_table(
     (``recovery`` NaN where ``loss < min_loss``) and every extra (diagnosis) column of the table.
     """
     _check(table, noise)
-    extra = [c for c in table.columns if c not in RESULT_COLUMNS and c != "magnitude"]
+    extra = [c for c in table.columns if c not in RESULT_COLUMNS and c not in POINT_COLUMNS]
     rows = []
     for seed, net in table.groupby("seed", sort=True):
         nominal = _nominal_value(
@@ -181,18 +184,32 @@ def median_recovery(long: pd.DataFrame) -> pd.DataFrame:
 
 
 def recovery_correlation(
-    networks: pd.DataFrame, x: str = "asymmetry", y: str = "recovery_paper"
+    networks: pd.DataFrame, x: str = "asymmetry", y: str = "recovery_paper",
+    confidence: float = 0.95,
 ) -> dict[str, Any]:
-    """Spearman rank correlation of ``y`` (recovery) with diagnosis column ``x`` over networks."""
+    """Spearman rank correlation of ``y`` (recovery) with diagnosis column ``x`` over networks.
+
+    ``ci``: the Fisher-z interval with Bonett and Wright's variance for Spearman's rho,
+    ``(1 + rho^2 / 2) / (n - 3)`` (needs n >= 4; NaN otherwise), at ``confidence``.
+    """
     for column in (x, y):
         if column not in networks.columns:
             raise ValueError(f"no column {column!r}; have {list(networks.columns)}")
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
     pair = networks[[x, y]].astype(np.float64).replace([np.inf, -np.inf], np.nan).dropna()
-    if len(pair) < 3:
-        return {"x": x, "y": y, "n": int(len(pair)), "rho": float("nan"), "p": float("nan")}
+    nan = float("nan")
+    out = {"x": x, "y": y, "n": int(len(pair)), "rho": nan, "p": nan, "ci": [nan, nan],
+           "confidence": float(confidence)}
+    if len(pair) < 3 or pair[x].nunique() < 2 or pair[y].nunique() < 2:
+        return out
     result = stats.spearmanr(pair[x], pair[y])
-    return {"x": x, "y": y, "n": int(len(pair)), "rho": float(result.statistic),
-            "p": float(result.pvalue)}
+    rho = float(result.statistic)
+    out.update(rho=rho, p=float(result.pvalue))
+    if len(pair) >= 4 and abs(rho) < 1:
+        half = stats.norm.ppf(0.5 + confidence / 2) * np.sqrt((1 + rho**2 / 2) / (len(pair) - 3))
+        out["ci"] = [float(np.tanh(np.arctanh(rho) - half)), float(np.tanh(np.arctanh(rho) + half))]
+    return out
 
 
 def distribution_summary(

@@ -13,17 +13,20 @@ Run folder layout::
     <run>/seed_NN/validation.json         clean / noisy validation rewards, diagnosis
     <run>/networks.csv                    one row per network (validation + diagnosis)
     <run>/selection.json                  the rule, the eligible networks, the selected one
+    <run>/evaluation.csv, ...             every network at the paper's protocol (``evaluate``,
+                                          ``carrl.study_eval``)
 
 CLI::
 
     python -m carrl.study train --run-dir DIR [--search search.json] [--seeds 0-23] [--workers 2]
     python -m carrl.study validate --run-dir DIR
     python -m carrl.study select --run-dir DIR
+    python -m carrl.study evaluate --run-dir DIR [--jobs 2] [--seeds 0-23]
     python -m carrl.study summarize TABLE.csv|parquet [--out summary.json]
     python -m carrl.study ship --run-dir DIR --to FOLDER [--force]
     python -m carrl.study export --run-dir DIR [--to carrl/data/cartpole_study]
 
-Every step resumes: networks (and validations) already in the folder are skipped.
+Every step resumes: networks (and validations, evaluations) already in the folder are skipped.
 """
 
 from __future__ import annotations
@@ -46,8 +49,9 @@ from stable_baselines3 import DQN
 from tqdm.auto import tqdm
 
 from carrl.diagnosis import diagnose, nominal_states
-from carrl.distribution import distribution_summary
-from carrl.io import PACKAGE_ROOT, atomic_write, atomic_write_text, ensure_writable, sha256_file
+from carrl.distribution import distribution_summary, per_network
+from carrl.io import atomic_write, atomic_write_text, ensure_writable, sha256_file
+from carrl.study_eval import EVAL_RECORDS, STUDY_DATA, EvalProtocol, evaluate_networks
 from carrl.train import TrainConfig, get_config, train
 from carrl.tuning import config_from_params
 from carrl.validation import NOISE_SIGMA, VALIDATION_SEEDS, validation_rewards
@@ -55,6 +59,7 @@ from carrl.validation import NOISE_SIGMA, VALIDATION_SEEDS, validation_rewards
 __all__ = [
     "CLEAN_THRESHOLD",
     "DATA_DIR",
+    "distribution_table",
     "export_records",
     "SELECTION_RULE",
     "load_study_config",
@@ -71,8 +76,8 @@ __all__ = [
 ]
 
 CLEAN_THRESHOLD = 195.0
-DATA_DIR = PACKAGE_ROOT / "data" / "cartpole_study"
-"""The shipped study record (search, per-network validation, selection): small files only."""
+DATA_DIR = STUDY_DATA
+"""The shipped study record (search, per-network validation, selection, evaluation)."""
 RECORDS = ("study.json", "networks.csv", "selection.json")
 
 
@@ -345,17 +350,30 @@ def ship(run_dir: str | os.PathLike[str], to: str | os.PathLike[str], seed: int 
 
 def export_records(run_dir: str | os.PathLike[str],
                    to: str | os.PathLike[str] = DATA_DIR) -> list[Path]:
-    """Copy the run's small records (``RECORDS``) into ``to`` (default: the shipped ``DATA_DIR``).
+    """Copy the run's records (``RECORDS``, and ``EVAL_RECORDS`` once evaluated) into ``to``
+    (default: the shipped ``DATA_DIR``).
 
-    ``ValueError`` naming what is missing: run ``train``, ``validate`` and ``select`` first.
+    ``ValueError`` naming what is missing: run ``train``, ``validate`` and ``select`` first; the
+    evaluation's files go all together or not at all.
     """
     run = Path(run_dir)
     missing = [name for name in RECORDS if not (run / name).is_file()]
     if missing:
         raise ValueError(f"{run} lacks {missing}; run train, validate and select first")
+    evaluated = [name for name in EVAL_RECORDS if (run / name).is_file()]
+    if evaluated and len(evaluated) < len(EVAL_RECORDS):
+        raise ValueError(f"{run} has only {evaluated} of the evaluation's {list(EVAL_RECORDS)}; "
+                         "rerun `evaluate`")
     target = ensure_writable(to)
     return [atomic_write(target / name, lambda tmp, n=name: shutil.copyfile(run / n, tmp))
-            for name in RECORDS]
+            for name in (*RECORDS, *evaluated)]
+
+
+def distribution_table(table: pd.DataFrame) -> pd.DataFrame:
+    """Per network (scalar eps): nominal, noisy, best CARRL and CARRL at 0.05, for printing."""
+    columns = ["seed", "nominal", "noisy", "best_eps", "best_carrl", "carrl_paper",
+               "recovery_paper"]
+    return per_network(table, "scalar")[columns].round(3)
 
 
 def _read_table(path: str | os.PathLike[str]) -> pd.DataFrame:
@@ -378,7 +396,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         "select": "apply the selection rule, write selection.json",
         "summarize": "distribution summary of a per-network CARRL results table",
         "ship": "copy the selected network into a models folder",
-        "export": "copy the run's small records (study, networks, selection) into the package",
+        "evaluate": "every network at the paper's protocol (nominal, noise, CARRL scalar and "
+                    "per-dimension eps), the per-network results table",
+        "export": "copy the run's records (study, networks, selection, evaluation) into the "
+                  "package",
     }
     for name, text in commands.items():
         p = sub.add_parser(name, help=text, description=text)
@@ -394,6 +415,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     sub.choices["validate"].add_argument("--episodes", type=int, default=100,
                                          help="episodes per validation seed")
     sub.choices["select"].add_argument("--threshold", type=float, default=CLEAN_THRESHOLD)
+    e = sub.choices["evaluate"]
+    e.add_argument("--jobs", type=int, default=1, help="joblib workers per sweep")
+    e.add_argument("--seeds", default=None, help="networks to evaluate (default: all validated)")
+    e.add_argument("--episodes", type=int, default=100, help="episodes per evaluation seed")
+    e.add_argument("--eval-seeds", default="0-4", help="evaluation seeds (the paper: 0-4)")
+    e.add_argument("--no-progress", action="store_true")
     s = sub.choices["summarize"]
     s.add_argument("table", help="per-network results table (.csv or .parquet)")
     s.add_argument("--out", default=None, help="JSON path (default: print)")
@@ -422,6 +449,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         atomic_write_text(Path(args.run_dir) / "selection.json",
                           json.dumps(result, indent=1) + "\n")
         print(json.dumps(result, indent=1))
+    elif args.command == "evaluate":
+        protocol = EvalProtocol(seeds=tuple(parse_seeds(args.eval_seeds)),
+                                episodes=args.episodes)
+        seeds = None if args.seeds is None else parse_seeds(args.seeds)
+        table = evaluate_networks(args.run_dir, protocol, n_jobs=args.jobs,
+                                  progress=not args.no_progress, seeds=seeds)
+        print(distribution_table(table).to_string(index=False))
     elif args.command == "summarize":
         summary = distribution_summary(_read_table(args.table), paper_eps=args.paper_eps)
         text = json.dumps(summary, indent=1) + "\n"

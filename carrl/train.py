@@ -96,46 +96,12 @@ CONFIGS: dict[str, TrainConfig] = {
         env="cartpole",
         stem=SHIPPED["cartpole"].stem,
         net_arch=(4, 4),
-        total_timesteps=90_000,
-        select_every=2_500,
-        select_episodes=10,
-        # rl-zoo's CartPole-v1 DQN settings (SB3 defaults learn nothing in 20k steps), with
-        # gamma 0.95 and learning rate 1e-3 instead of 0.99 and 2.3e-3: with rl-zoo's values
-        # the 2 x 4 network often collapsed to a constant action (dead ReLUs under large
-        # Q targets) and stayed near 100 steps.
-        dqn={
-            "learning_rate": 1e-3,
-            "batch_size": 64,
-            "buffer_size": 100_000,
-            "learning_starts": 1_000,
-            "gamma": 0.95,
-            "target_update_interval": 10,
-            "train_freq": 256,
-            "gradient_steps": 128,
-            "exploration_fraction": 0.16,
-            "exploration_final_eps": 0.04,
-        },
-        notes=(
-            "gymnasium CartPole-v1 with the paper's 200-step limit; rl-zoo's CartPole DQN "
-            "settings with gamma 0.95 and learning rate 1e-3, network shrunk to the paper's "
-            "2 x 4 hidden units. The best of the checkpoints scored every 2,500 steps (greedy "
-            "mean reward on 10 held-out episodes) is kept. The 2 x 4 net is fragile: with this "
-            "config seeds 0-9 gave nominal rewards (seeds 0-4 x 20 episodes) of 200, 172, 106, "
-            "131, 174, 67, 89, 195, 200, 40; seed 0 is shipped (nominal 200 and the clearest "
-            "drop under noise of the two that reach 200). rl-zoo's own values (gamma 0.99, lr "
-            "2.3e-3) reached ~100-115 in 60k steps."
-        ),
-    ),
-    "cartpole-tuned": TrainConfig(
-        name="cartpole-tuned",
-        env="cartpole",
-        stem="cartpole_tuned_dqn",
-        net_arch=(4, 4),
         total_timesteps=60_000,
         select_every=2_500,
         select_episodes=10,
-        # The best trial of the Bayesian-optimisation search (carrl.tuning; the record is
-        # carrl/data/cartpole_study/search.json), trained by the study for 24 seeds.
+        # The best trial of the Bayesian-optimisation search (carrl.tuning; its record is
+        # carrl/data/cartpole_study/search.json); the study (carrl.study) trained seeds 0-23 of
+        # it and the seed is the one its selection rule picks.
         dqn={
             "learning_rate": 0.009343988114420077,
             "batch_size": 128,
@@ -153,10 +119,9 @@ CONFIGS: dict[str, TrainConfig] = {
             "gymnasium CartPole-v1 with the paper's 200-step limit, the paper's 2 x 4 network. "
             "DQN hyperparameters found by Bayesian optimisation (optuna TPE, `carrl.tuning`) on "
             "the nominal greedy validation reward of networks trained for 60k steps on two "
-            "training seeds (trial 42, objective 200.0). The study trained seeds 0-23 of this "
-            "config (`carrl.study`); seed 22 was selected by the rule fixed before any CARRL "
-            "result: among networks with clean validation reward >= 195 (19 of 24), the median "
-            "under uniform noise sigma = 0.25 on validation seeds 100-104. The best of the "
+            "training seeds, as the paper tuned on the training reward (not on CARRL's result). "
+            "The study (`carrl.study`) trained seeds 0-23 of this config; the shipped seed is "
+            "the one its selection rule picks (see the selection section). The best of the "
             "checkpoints scored every 2,500 steps (10 held-out episodes) is kept."
         ),
     ),

@@ -17,7 +17,9 @@ import numpy as np
 
 from carrl.evaluate import SweepConfig, sweep
 
-__all__ = ["EVALUATION_SEEDS", "NOISE_SIGMA", "VALIDATION_SEEDS", "validation_rewards"]
+__all__ = [
+    "EVALUATION_SEEDS", "NOISE_SIGMA", "VALIDATION_SEEDS", "check_seeds", "validation_rewards",
+]
 
 EVALUATION_SEEDS = (0, 1, 2, 3, 4)
 """The paper-protocol evaluation seeds: never used to tune or select."""
@@ -29,7 +31,8 @@ NOISE_SIGMA = 0.25
 """The paper's CartPole noise: uniform, sigma = 0.25 on all four observations (Sec. 4.2)."""
 
 
-def _check_seeds(seeds: Sequence[int]) -> tuple[int, ...]:
+def check_seeds(seeds: Sequence[int]) -> tuple[int, ...]:
+    """``seeds`` as ints, non-empty and disjoint from the evaluation seeds (else ``ValueError``)."""
     try:
         out = tuple(int(s) for s in seeds)
     except (TypeError, ValueError) as error:
@@ -54,7 +57,7 @@ def validation_rewards(
     ``len(seeds) * episodes_per_seed`` rewards each, in (seed, episode) order; every sigma sees
     the same initial states. Evaluation seeds 0-4 are refused (``ValueError``).
     """
-    seeds = _check_seeds(seeds)
+    seeds = check_seeds(seeds)
     if not isinstance(episodes_per_seed, int | np.integer) or episodes_per_seed < 1:
         raise ValueError(f"episodes_per_seed must be a positive int, got {episodes_per_seed!r}")
     values = [float(s) for s in sigmas]
