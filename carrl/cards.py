@@ -2,8 +2,11 @@
 
 A card is a JSON file of numbers computed from the model archive (an evaluation sweep over the
 card's grid, ``CARD_EVALUATION``, with per-point means, bootstrap intervals and per-seed means)
-plus its markdown rendering; nothing in it is typed by hand. The JSON also records the archive's
-sha256, which ``carrl.models.load_model`` checks before it loads a shipped model.
+plus its markdown rendering; nothing in it is typed by hand. A model that is one of the CartPole
+study's networks also gets the study's selection rule and its place among the study's networks
+(``carrl.study_results.study_position``, from the shipped study records). The JSON also
+records the archive's sha256, which ``carrl.models.load_model`` checks before it loads a shipped
+model.
 ``carrl card NAME`` is the command line.
 """
 
@@ -26,6 +29,7 @@ from carrl.evaluate import SweepConfig, summarize, sweep
 from carrl.io import atomic_write_text, ensure_writable, sha256_file
 from carrl.models import ModelFiles, load_model, shipped, shipping_folder
 from carrl.networks import linear_relu_layers
+from carrl.study_results import study_position
 from carrl.train import get_config
 
 __all__ = [
@@ -180,9 +184,10 @@ def write_card(
     grid = CARD_EVALUATION[name]
     df = sweep(card_config(name, paths.model, seeds, episodes_per_seed), cache=False,
                progress=False)
+    digest = sha256_file(paths.model)
     card = {
         "model": paths.model.name,
-        "sha256": sha256_file(paths.model),
+        "sha256": digest,
         "config": asdict(config),
         "architecture": [[int(w.shape[1]), int(w.shape[0])] for w, _ in linear_relu_layers(model)],
         "training": record,
@@ -196,6 +201,7 @@ def write_card(
             "p": "inf",
             "points": card_points(df),
         },
+        "study": study_position(digest),
         "versions": {
             "stable_baselines3": stable_baselines3.__version__,
             "torch": torch.__version__,
@@ -290,6 +296,48 @@ def _quality_lines(card: dict[str, Any]) -> list[str]:
     ]
 
 
+_STUDY_ROWS = (
+    ("nominal", "nominal (no noise)"),
+    ("noisy", "uniform noise sigma = 0.25, DQN"),
+    ("carrl_paper_eps", "CARRL eps = 0.05 under that noise"),
+    ("best_carrl", "CARRL at its best eps under that noise"),
+    ("recovery_paper_eps", "share of the noise loss recovered at eps = 0.05"),
+)
+
+
+def _study_lines(study: Mapping[str, Any] | None) -> list[str]:
+    """The selection rule and the network's place among the study's networks (if one of them)."""
+    if not study:
+        return []
+    protocol = study["protocol"]
+    chosen = study["seed"] == study["selected_seed"]
+    lines = [
+        "",
+        "## Selection and place in the study",
+        "",
+        f"This network is seed {study['seed']} of the {study['n_networks']} networks that the "
+        "CartPole study (`carrl.study`) trained with this config"
+        + (", and the one its selection rule picked" if chosen else
+           f"; the selection rule picked seed {study['selected_seed']}")
+        + f" ({study['n_eligible']} eligible). The rule: {study['rule']}",
+        "",
+        f"Among all {study['n_networks']} networks at the paper's protocol (seeds "
+        f"{protocol['seeds']} x {protocol['episodes']} episodes per point, Fast-Lin, the same "
+        "eps on all four observations; `carrl/data/cartpole_study/evaluation.csv`):",
+        "",
+        "| quantity | this network | networks below | networks above | median of the networks |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    def number(value: float | None) -> str:
+        return "undefined" if value is None else f"{value:.3g}"
+
+    for key, text in _STUDY_ROWS:
+        q = study["quantities"][key]
+        lines.append(f"| {text} | {number(q['value'])} | {q['below']} | {q['above']} | "
+                     f"{number(q['median'])} (of {q['n']}) |")
+    return lines
+
+
 def render_card(card: dict[str, Any]) -> str:
     """The markdown model card for ``card`` (the dict ``write_card`` stores as JSON)."""
     config = card["config"]
@@ -358,6 +406,7 @@ def render_card(card: dict[str, Any]) -> str:
                 f"The full run would take about {estimate:.0f} s with the single env "
                 f"(estimated from that rate) against {record['wall_time_s']:.0f} s measured."
             )
+    lines += _study_lines(card.get("study"))
     evaluation = card["evaluation"]
     percent = {"reached_goal", "collided"}
     cartpole = config["env"] == "cartpole"

@@ -6,8 +6,9 @@ changed result changes the verdict.
 
 - ``Estimate(mean, lo, hi)``: a number with its (95 %) interval.
 - Rules (each returns a ``Judgement``: the verdict and the rule's text): ``lower_than``,
-  ``higher_than``, ``at_most``, ``largest``, ``correlated``, ``uncorrelated``, ``both_hold``,
-  ``increasing``.
+  ``higher_than``, ``at_most``, ``at_least``, ``largest``, ``correlated``, ``uncorrelated``,
+  ``both_hold``, ``increasing``, ``holds_typically`` (an effect over many trained networks),
+  ``rank_correlated`` (Spearman's rho of a stated sign).
 - ``Claim``: one row of a page's claims table; ``claims_table`` builds the table.
 - ``write_record``: a notebook's key numbers and claims as a small JSON file next to its figures,
   for the tests and for readers who want the numbers without the page.
@@ -33,14 +34,17 @@ __all__ = [
     "Claim",
     "Estimate",
     "Judgement",
+    "at_least",
     "at_most",
     "both_hold",
     "claims_table",
     "correlated",
     "higher_than",
+    "holds_typically",
     "increasing",
     "largest",
     "lower_than",
+    "rank_correlated",
     "uncorrelated",
     "write_record",
 ]
@@ -149,6 +153,38 @@ def at_most(value: Estimate, reproduced_below: float, partly_below: float,
     return Judgement(PARTLY if value.mean <= b else NOT, rule)
 
 
+def at_least(value: Estimate, reproduced_above: float, partly_above: float,
+             unit: str = "") -> Judgement:
+    """A quantity that should be large: mean >= ``reproduced_above`` -> reproduced; mean >=
+    ``partly_above`` -> partly; otherwise not reproduced (the mirror of ``at_most``)."""
+    value = _estimate("value", value)
+    a, b = _finite("reproduced_above", reproduced_above), _finite("partly_above", partly_above)
+    if not a >= b:
+        raise ValueError(f"need reproduced_above >= partly_above, got {a} < {b}")
+    rule = (f"at least {a:g}{unit}: reproduced; at least {b:g}{unit}: partly; less: not "
+            "reproduced")
+    if value.mean >= a:
+        return Judgement(REPRODUCED, rule)
+    return Judgement(PARTLY if value.mean >= b else NOT, rule)
+
+
+def holds_typically(share: Estimate, count: int, typical: float = 0.5) -> Judgement:
+    """An effect over many units (e.g. trained networks), ``share`` of which show it (``count``
+    of them): the share's interval above ``typical`` -> reproduced (the effect is typical); at
+    least one unit -> partly (it holds for some); none -> not reproduced."""
+    share = _estimate("share", share)
+    if isinstance(count, bool) or not isinstance(count, int | np.integer) or count < 0:
+        raise ValueError(f"count must be a non-negative int, got {count!r}")
+    typical = _finite("typical", typical)
+    if not 0 < typical < 1 or not 0 <= share.lo <= share.hi <= 1:
+        raise ValueError(f"need 0 < typical < 1 and a share in [0, 1], got {typical}, {share}")
+    rule = (f"the share's 95 % interval above {typical:g} (typical): reproduced; at least one "
+            "network: partly (for some); none: not reproduced")
+    if share.lo > typical:
+        return Judgement(REPRODUCED, rule)
+    return Judgement(PARTLY if count > 0 else NOT, rule)
+
+
 def largest(values: Mapping[Any, float], which: Any) -> Judgement:
     """``values[which]`` is the largest of ``values`` -> reproduced; larger than the smallest ->
     partly; otherwise not reproduced (needs at least two values)."""
@@ -173,6 +209,23 @@ def correlated(r: Estimate, strong: float = 0.7) -> Judgement:
     rule = (f"Pearson r >= {strong:g} with its 95 % interval above 0: reproduced; one of the two: "
             "partly; neither: not reproduced")
     hits = (r.mean >= strong) + (r.lo > 0)
+    return Judgement((NOT, PARTLY, REPRODUCED)[hits], rule)
+
+
+def rank_correlated(rho: Estimate, negative: bool, strong: float = 0.5) -> Judgement:
+    """A monotone relation of a stated sign: Spearman's rho of that sign with ``|rho| >=
+    strong`` and its interval excluding 0 on that side -> reproduced; one of the two -> partly;
+    neither -> not reproduced."""
+    rho = _estimate("rho", rho)
+    if not isinstance(negative, bool | np.bool_):
+        raise TypeError(f"negative must be a bool, got {negative!r}")
+    strong = _finite("strong", strong)
+    sign = -1.0 if negative else 1.0
+    side = "below" if negative else "above"
+    rule = (f"Spearman's rho {'<=' if negative else '>='} {sign * strong:g} with its 95 % "
+            f"interval {side} 0: reproduced; one of the two: partly; neither: not reproduced")
+    bound = rho.hi if negative else rho.lo
+    hits = (sign * rho.mean >= strong) + (sign * bound > 0)
     return Judgement((NOT, PARTLY, REPRODUCED)[hits], rule)
 
 

@@ -8,9 +8,10 @@ Modes: ``"smoke"`` (seconds, for the tests), ``"quick"`` (a few minutes, for dev
 test cases, the other agent's policy cycling with the case index, Fast-Lin bounds on an L_inf
 ball, with the paper's named magnitudes FGST 0.17/0.23 m and noise 0.28/0.55 m in the grid).
 
-``PAPER_SETTING`` is the paper's setting as parameters; ``paper_label`` decides whether a page may
-call the paper's claim "paper" (its parameters equal the paper's) or must say that the paper's
-claim is for another setting.
+``PAPER_SETTING`` is the paper's collision-avoidance setting as parameters and
+``CARTPOLE_SETTING`` its CartPole one; ``paper_label`` decides whether a page may call the paper's
+claim "paper" (its parameters equal the paper's) or must say that the paper's claim is for
+another setting.
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ from carrl.envs.test_cases import swap_case, swap_family
 from carrl.evaluate import SweepConfig
 
 __all__ = [
+    "CARTPOLE_CLAIMS",
+    "CARTPOLE_SETTING",
     "CLAIMS",
     "MODES",
     "PAPER_SETTING",
@@ -223,28 +226,43 @@ PAPER_SETTING: dict[str, Any] = {
 model is our reading of "the other agent's position" being perturbed)."""
 
 
-def setting_differences(parameters: Mapping[str, Any]) -> list[str]:
+CARTPOLE_SETTING: dict[str, Any] = {
+    "seeds": 5,
+    "episodes": 100,
+    "sigma": 0.25,
+    "eps": 0.05,
+    "method": "fast-lin",
+    "p": math.inf,
+    "net_arch": (4, 4),
+}
+"""The paper's CartPole setting (Sec. 4.2) as the CartPole page's parameters."""
+
+
+def setting_differences(parameters: Mapping[str, Any],
+                        setting: Mapping[str, Any] = PAPER_SETTING) -> list[str]:
     """``"name = ours (paper: theirs)"`` for every given parameter that differs from the paper's.
 
-    Only the keys of ``PAPER_SETTING`` that ``parameters`` holds are compared; an unknown key
-    raises ``ValueError`` (a page must not compare a setting the paper does not define).
+    Only the keys of ``setting`` (default ``PAPER_SETTING``) that ``parameters`` holds are
+    compared; an unknown key raises ``ValueError`` (a page must not compare a setting the paper
+    does not define).
     """
-    unknown = set(parameters) - set(PAPER_SETTING)
+    unknown = set(parameters) - set(setting)
     if unknown:
         raise ValueError(f"not part of the paper's setting: {sorted(unknown)}")
     out = []
     for name, value in parameters.items():
-        paper = PAPER_SETTING[name]
+        paper = setting[name]
         same = (tuple(value) == tuple(paper)) if isinstance(paper, tuple) else value == paper
         if not same:
             out.append(f"{name} = {value!r} (paper: {paper!r})")
     return out
 
 
-def paper_label(parameters: Mapping[str, Any]) -> str:
-    """The header of the paper's column: ``"paper"`` when ``parameters`` equal the paper's setting,
-    otherwise ``"paper (for another setting: ...)"`` listing the differences."""
-    differences = setting_differences(parameters)
+def paper_label(parameters: Mapping[str, Any],
+                setting: Mapping[str, Any] = PAPER_SETTING) -> str:
+    """The header of the paper's column: ``"paper"`` when ``parameters`` equal the paper's setting
+    (``setting``), otherwise ``"paper (for another setting: ...)"`` listing the differences."""
+    differences = setting_differences(parameters, setting)
     if not differences:
         return "paper"
     return "paper (for another setting: " + "; ".join(differences) + ")"
@@ -280,3 +298,18 @@ CLAIMS: dict[str, str] = {
                  "seen in Fig. 6(f) [eps = 1.0]",
 }
 """The paper's claims checked by the Fig. 3-6 pages, quoted (Sec. 4.1 and the captions)."""
+
+
+CARTPOLE_CLAIMS: dict[str, str] = {
+    "nominal": "The reward of a nominal DQN drops from 199 [...] under uniform noise",
+    "noise": "The reward of a nominal DQN drops from 199 to 141 under uniform noise with "
+             "sigma=.25 added to all observations",
+    "carrl": "CARRL, however, considers the worst-case state [...] resulting in a policy that "
+             "recovers a reward of 180 with eps=.05, under the same noise conditions",
+    "generalize": "Experiments in cartpole show that the increased robustness to noise can "
+                  "generalize to another domain",
+    "vector_eps": "the observation vector (network input) could have elements with "
+                  "substantially different scales [...] motivating our extension with eps as a "
+                  "vector",
+}
+"""The paper's CartPole claims (Sec. 4.2) and its motivation of a vector eps (Sec. 1), quoted."""

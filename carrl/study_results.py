@@ -129,10 +129,10 @@ def load_results(folder: str | os.PathLike[str] = STUDY_DATA) -> StudyResults:
         weights = {key: data[key] for key in data.files}
     return StudyResults(
         folder=path,
-        table=pd.read_csv(path / "evaluation.csv", float_precision="round_trip"),
+        table=pd.read_csv(path / "evaluation.csv"),
         episodes=pd.read_parquet(path / "evaluation_episodes.parquet"),
         record=json.loads((path / "evaluation.json").read_text()),
-        validation=pd.read_csv(path / "networks.csv", float_precision="round_trip"),
+        validation=pd.read_csv(path / "networks.csv"),
         weights=weights,
     )
 
@@ -258,10 +258,14 @@ def replay(results: StudyResults, seeds: Sequence[int], eval_seeds: Sequence[int
 
 
 def _rank_text(values: pd.Series, value: float) -> dict[str, Any]:
+    """The value, how many networks lie below / above it, and their median (None: undefined)."""
     v = values.to_numpy(np.float64)
     v = v[~np.isnan(v)]
-    return {"value": float(value), "below": int(np.sum(v < value)),
-            "above": int(np.sum(v > value)), "n": int(len(v)), "median": float(np.median(v))}
+    defined = bool(np.isfinite(value))
+    return {"value": float(value) if defined else None,
+            "below": int(np.sum(v < value)) if defined else 0,
+            "above": int(np.sum(v > value)) if defined else 0, "n": int(len(v)),
+            "median": float(np.median(v)) if len(v) else None}
 
 
 def study_position(model_sha256: str, folder: str | os.PathLike[str] = STUDY_DATA

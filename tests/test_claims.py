@@ -16,14 +16,17 @@ from carrl.claims import (
     Claim,
     Estimate,
     Judgement,
+    at_least,
     at_most,
     both_hold,
     claims_table,
     correlated,
     higher_than,
+    holds_typically,
     increasing,
     largest,
     lower_than,
+    rank_correlated,
     uncorrelated,
     write_record,
 )
@@ -156,6 +159,52 @@ def test_increasing(values: list, verdict: str) -> None:
 def test_increasing_needs_two_values() -> None:
     with pytest.raises(ValueError, match="at least two"):
         increasing([E.exact(1.0)])
+
+
+@pytest.mark.parametrize(("mean", "verdict"), [
+    (199.0, "reproduced"), (195.0, "reproduced"), (190.0, "partly"), (180.0, "partly"),
+    (179.9, "not reproduced"),
+])
+def test_at_least(mean: float, verdict: str) -> None:
+    judgement = at_least(E(mean, mean - 1, mean + 1), 195, 180)
+    assert judgement.verdict == verdict
+    assert "195" in judgement.rule and "180" in judgement.rule
+    with pytest.raises(ValueError, match="reproduced_above >= partly_above"):
+        at_least(E.exact(0.0), 0.1, 0.2)
+
+
+@pytest.mark.parametrize(("share", "count", "verdict"), [
+    (E(0.8, 0.6, 0.9), 16, "reproduced"),
+    (E(0.6, 0.4, 0.8), 12, "partly"),  # interval reaches below 0.5: not shown to be typical
+    (E(0.05, 0.001, 0.2), 1, "partly"),  # holds for one network
+    (E(0.0, 0.0, 0.17), 0, "not reproduced"),
+])
+def test_holds_typically(share: Estimate, count: int, verdict: str) -> None:
+    assert holds_typically(share, count).verdict == verdict
+
+
+def test_holds_typically_checks_its_inputs() -> None:
+    with pytest.raises(ValueError, match="count"):
+        holds_typically(E.exact(0.5), -1)
+    with pytest.raises(ValueError, match="share in"):
+        holds_typically(E(1.2, 1.1, 1.3), 3)
+    with pytest.raises(ValueError, match="typical"):
+        holds_typically(E.exact(0.5), 3, typical=1.0)
+
+
+@pytest.mark.parametrize(("rho", "negative", "verdict"), [
+    (E(-0.7, -0.9, -0.3), True, "reproduced"),
+    (E(-0.3, -0.6, -0.05), True, "partly"),  # interval below 0, weak
+    (E(-0.6, -0.85, 0.1), True, "partly"),  # strong, interval reaches 0
+    (E(-0.2, -0.6, 0.3), True, "not reproduced"),
+    (E(0.7, 0.3, 0.9), True, "not reproduced"),  # the wrong sign
+    (E(0.7, 0.3, 0.9), False, "reproduced"),
+])
+def test_rank_correlated(rho: Estimate, negative: bool, verdict: str) -> None:
+    judgement = rank_correlated(rho, negative)
+    assert judgement.verdict == verdict and "Spearman" in judgement.rule
+    with pytest.raises(TypeError, match="bool"):
+        rank_correlated(rho, 1)  # type: ignore[arg-type]
 
 
 def test_every_rule_gives_a_known_verdict_and_its_rule_text() -> None:

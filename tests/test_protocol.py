@@ -14,6 +14,8 @@ import pytest
 from carrl.envs.sensing import SENSED_POSITION
 from carrl.envs.test_cases import paths_conflict
 from carrl.protocol import (
+    CARTPOLE_CLAIMS,
+    CARTPOLE_SETTING,
     CLAIMS,
     MODES,
     PAPER_SETTING,
@@ -112,6 +114,17 @@ def test_paper_label_only_for_the_papers_setting() -> None:
     assert paper_label({"sigma_fig5": 0.3}) != "paper"
     with pytest.raises(ValueError, match="not part of the paper's setting"):
         paper_label({"n_jobs": 2})
+
+
+def test_cartpole_paper_label() -> None:
+    same = {"seeds": 5, "episodes": 100, "sigma": 0.25, "eps": 0.05, "method": "fast-lin",
+            "p": math.inf, "net_arch": (4, 4)}
+    assert paper_label(same, CARTPOLE_SETTING) == "paper"
+    label = paper_label({**same, "sigma": 0.3}, CARTPOLE_SETTING)
+    assert "sigma = 0.3 (paper: 0.25)" in label
+    with pytest.raises(ValueError, match="not part of the paper's setting"):
+        paper_label({"cases": "paper"}, CARTPOLE_SETTING)
+    assert set(CARTPOLE_CLAIMS) >= {"noise", "carrl", "vector_eps"}
 
 
 def test_full_mode_parameters_get_the_paper_label() -> None:

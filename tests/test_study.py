@@ -282,9 +282,29 @@ def test_summarize_cli_writes_the_summary(tmp_path: Path) -> None:
     assert summary == json.loads(json.dumps(distribution_summary(table)))
 
 
+def test_correlation_interval_and_point_columns() -> None:
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=30)
+    nets = pd.DataFrame({"asymmetry": x, "recovery_paper": -x + rng.normal(0, 0.5, 30)})
+    corr = recovery_correlation(nets)
+    rho, n = corr["rho"], corr["n"]
+    half = stats.norm.ppf(0.975) * np.sqrt((1 + rho**2 / 2) / (n - 3))
+    np.testing.assert_allclose(corr["ci"], np.tanh(np.arctanh(rho) + np.array([-half, half])))
+    assert corr["ci"][0] < rho < corr["ci"][1] < 0
+    assert np.isnan(recovery_correlation(nets.iloc[:3])["ci"]).all()
+    constant = nets.assign(asymmetry=1.0)
+    assert np.isnan(recovery_correlation(constant)["rho"])
+    # Per-point columns (n, balanced, magnitude) are not carried as network constants.
+    table, _ = _synthetic_table(3)
+    table = table.assign(n=500, balanced=np.linspace(0, 1, len(table)), magnitude=0.25)
+    long = recovery_table(table)
+    assert not {"n", "balanced", "magnitude"} & set(long.columns)
+    assert {"asymmetry", "action_gap"} <= set(per_network(table).columns)
+
+
 def test_tuned_config_is_the_shipped_search_and_selection() -> None:
     searched, _ = S.study_config(S.DATA_DIR / "search.json")
-    tuned = get_config("cartpole-tuned")
+    tuned = get_config("cartpole")
     for field in ("dqn", "net_arch", "total_timesteps", "select_every", "select_episodes"):
         assert getattr(tuned, field) == getattr(searched, field), field
     recorded = S.load_study_config(S.DATA_DIR)
