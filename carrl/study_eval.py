@@ -29,7 +29,7 @@ protocol and the package code are those of its stored evaluation)::
     weights.npz                    every network's layers (2 x 4), to verify without the archives
 
 ``carrl.study export`` ships the last four next to the study records (``STUDY_DATA``);
-``carrl.study_verify`` recomputes any part of the shipped numbers from the shipped weights.
+``carrl.study_results`` recomputes any part of the shipped numbers from the shipped weights.
 """
 
 from __future__ import annotations

@@ -77,6 +77,10 @@ def test_installed_package_runs_from_elsewhere_and_writes_nothing_into_itself(
     for name in ("cartpole_dqn", "collision_avoidance_dqn"):
         for suffix in (".zip", ".json", ".md", "_training.json", "_training_log.csv"):
             assert (package / "data" / "models" / f"{name}{suffix}").is_file()
+    study = ("evaluation.csv", "evaluation.json", "evaluation_episodes.parquet", "weights.npz",
+             "networks.csv", "selection.json", "study.json", "search.json")
+    for name in study:  # what the CartPole page and the card's study section read
+        assert (package / "data" / "cartpole_study" / name).is_file(), name
     before = _snapshot(package)
     elsewhere, cache = tmp_path / "elsewhere", tmp_path / "cache"
     elsewhere.mkdir()
