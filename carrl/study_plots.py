@@ -129,20 +129,25 @@ def recovery_vs_diagnosis(networks: pd.DataFrame, xs: Sequence[tuple[str, str]],
 
 
 def scalar_vs_scaled(long: pd.DataFrame, eps: Sequence[float]) -> Figure:
-    """Recovery with the per-dimension eps against the scalar eps, one point per network."""
-    _require(long, ["seed", "eps_kind", "eps", "recovery"], "recovery table")
-    wide = long.pivot_table(index=["seed", "eps"], columns="eps_kind", values="recovery")
+    """CARRL's gain over the noisy DQN (steps) with the per-dimension eps against the scalar eps,
+    one point per network and eps (in steps rather than recovery shares, which a network with a
+    small noise loss blows up)."""
+    _require(long, ["seed", "eps_kind", "eps", "noisy", "carrl"], "recovery table")
+    gain = long.assign(gain=long["carrl"] - long["noisy"])
+    wide = gain.pivot_table(index=["seed", "eps"], columns="eps_kind", values="gain")
     with sns.axes_style("whitegrid"):
-        fig = Figure(figsize=(4.6, 4.3), layout="constrained")
+        fig = Figure(figsize=(4.8, 4.5), layout="constrained")
         ax = fig.subplots()
         colors = sns.color_palette("viridis", len(eps))
         for color, e in zip(colors, eps, strict=True):
             rows = wide.xs(e, level="eps")
             ax.plot(rows["scalar"], rows["scaled"], "o", color=color, label=f"eps = {e:g}",
                     alpha=0.8)
-        lims = [np.nanmin(wide.to_numpy()), np.nanmax(wide.to_numpy())]
+        lims = [float(np.nanmin(wide.to_numpy())), float(np.nanmax(wide.to_numpy()))]
         ax.plot(lims, lims, "k--", lw=0.8)
-        ax.set_xlabel("recovery, scalar eps")
-        ax.set_ylabel("recovery, per-dimension eps")
+        ax.axhline(0, color="k", lw=0.6)
+        ax.axvline(0, color="k", lw=0.6)
+        ax.set_xlabel("CARRL - noisy DQN (steps), scalar eps")
+        ax.set_ylabel("CARRL - noisy DQN (steps), per-dimension eps")
         ax.legend(fontsize="small")
     return fig

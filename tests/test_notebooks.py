@@ -22,6 +22,7 @@ import pytest
 
 from carrl.claims import VERDICTS
 from carrl.protocol import grid, swaps
+from carrl.study_results import load_results
 
 ROOT = Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("build_book", ROOT / "tools" / "build_book.py")
@@ -191,6 +192,40 @@ def check_05(numbers: dict, claims: list[dict], out: Path) -> None:
         assert (out / "recordings" / name).stat().st_size > 1000
 
 
+def check_06(numbers: dict, claims: list[dict], out: Path) -> None:
+    results = load_results()
+    seed = results.selected_seed
+    assert numbers["mode"] == "smoke" and numbers["selected_seed"] == seed
+    assert numbers["paper_column"] == "paper"  # the shipped table is at the paper's protocol
+    table = results.table.set_index(["seed", "perturbation", "eps_kind", "eps"])
+    for key, (perturbation, eps) in {"nominal": ("none", 0.0), "noisy": ("uniform", 0.0),
+                                     "carrl_paper": ("uniform", 0.05)}.items():
+        row = table.loc[(seed, perturbation, "scalar", eps)]
+        assert numbers["shipped"][key] == {"mean": row["reward_mean"], "lo": row["reward_lo"],
+                                           "hi": row["reward_hi"]}
+    points = len(results.table) // results.table["seed"].nunique()  # points per network
+    verification = numbers["verification"]
+    assert [row["episodes"] for row in verification] == [points * 3, points * 2]
+    assert verification[0]["seed"] == seed and all(row["differ"] == 0 for row in verification)
+    assert numbers["rows_checked"] == len(results.table)
+    eligible = results.table.groupby("seed")["eligible"].first()
+    assert numbers["n_networks"] == len(eligible) and numbers["n_eligible"] == eligible.sum()
+    assert len(numbers["networks"]) == eligible.sum()
+    for row in numbers["networks"]:
+        expected = (row["carrl_paper"] - row["noisy"]) / (row["nominal"] - row["noisy"])
+        assert row["recovery_paper"] == pytest.approx(expected)
+        assert row["best_carrl"] >= row["carrl_paper"]
+    for kind in ("scalar", "scaled"):
+        frac = numbers["recovers_half"][kind]
+        assert frac["n"] == eligible.sum() - frac["excluded"] and 0 <= frac["k"] <= frac["n"]
+        assert 0 <= frac["ci"][0] <= frac["fraction"] <= frac["ci"][1] <= 1
+    _check_claims(claims, 6)
+    scalar = numbers["recovers_half"]["scalar"]
+    assert f"{scalar['k']} of {scalar['n']} networks" in claims[3]["ours"]
+    for name in ("distribution", "reward_vs_eps", "scalar_vs_scaled", "diagnosis"):
+        assert (out / "figures" / f"06_cartpole_{name}.png").is_file()
+
+
 def check_07(numbers: dict, claims: list[dict], out: Path) -> None:
     timings = numbers["timings"]
     assert {row["batch"] for row in timings} == {1, 1024}
@@ -221,6 +256,7 @@ RECORD_CHECKS: dict[str, Callable[[dict, list[dict], Path], None]] = {
     "03_robustness_vs_eps": check_03,
     "04_best_eps_correlation": check_04,
     "05_trajectories": check_05,
+    "06_cartpole": check_06,
     "07_runtime": check_07,
     "08_tightness": check_08,
 }

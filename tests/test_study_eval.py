@@ -16,7 +16,9 @@ from carrl import study_eval as E
 from carrl.diagnosis import carrl_switches, noisy_states
 from carrl.distribution import RESULT_COLUMNS, distribution_summary, per_network
 from carrl.evaluate import SweepConfig, sweep, weights_digest
+from carrl.io import sha256_file
 from carrl.models import load_model
+from carrl.models import shipped as shipped_model
 from carrl.networks import q_network
 from carrl.study_results import (
     StudyResultsMismatch,
@@ -188,3 +190,27 @@ def test_noisy_states_and_carrl_switches() -> None:
     assert none["switch_rate"] == 0 and np.isnan(none["switch_to_less_sensitive"])
     some = carrl_switches(net, states, 0.5, [1.0, 2.0])
     assert 0 < some["switch_rate"] <= 1 and 0 <= some["switch_to_less_sensitive"] <= 1
+
+
+def test_the_shipped_results_are_what_the_code_computes() -> None:
+    """The shipped table from the shipped episodes; a part of the episodes rerun live; the
+    shipped model is the selected network and its card's study section is recomputed."""
+    results = load_results()
+    assert check_table(results) == len(results.table)
+    seed = results.selected_seed
+    assert get_config("cartpole").seed == seed
+    report = replay(results, [seed, 0], eval_seeds=(1,), episodes=4)
+    assert report["differ"].eq(0).all()
+    files = shipped_model("cartpole").files()
+    record = results.network_record(seed)
+    assert sha256_file(files.model) == record["model_sha256"]
+    assert weights_digest(load_model("cartpole")) == record["weights_sha256"]
+    card = json.loads(files.card.read_text())
+    assert card["study"] == json.loads(json.dumps(study_position(card["sha256"])))
+    # The card's sweep and the study's evaluation are the same episodes: the same means.
+    rows = results.table[(results.table["seed"] == seed)
+                         & (results.table["eps_kind"] == "scalar")].set_index(
+        ["perturbation", "eps"])
+    for point in card["evaluation"]["points"]:
+        mean = rows.loc[(point["perturbation"], point["eps"]), "reward_mean"]
+        assert point["reward"]["mean"] == pytest.approx(mean, abs=1e-9)
