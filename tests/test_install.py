@@ -82,6 +82,10 @@ def test_installed_package_runs_from_elsewhere_and_writes_nothing_into_itself(
             assert (package / "data" / "models" / f"{name}{suffix}").is_file()
     for suffix in (".parquet", ".json"):  # the shipped highway sweep rows and their sidecar
         assert (package / "data" / "results" / f"highway{suffix}").is_file()
+    study = ("evaluation.csv", "evaluation.json", "evaluation_episodes.parquet", "weights.npz",
+             "networks.csv", "selection.json", "study.json", "search.json")
+    for name in study:  # what the CartPole page and the card's study section read
+        assert (package / "data" / "cartpole_study" / name).is_file(), name
     before = _snapshot(package)
     elsewhere, cache = tmp_path / "elsewhere", tmp_path / "cache"
     elsewhere.mkdir()
