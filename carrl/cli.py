@@ -299,3 +299,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"carrl {args.command}: error: {error}", file=sys.stderr)
         return 2
     return 0
+
+
+if __name__ == "__main__":  # python -m carrl.cli, as python -m carrl
+    raise SystemExit(main())
