@@ -277,21 +277,23 @@ _DEFAULT_LABELS = {"reward": "reward", "reached_goal": "goal %", "collided": "co
 
 
 def _table(
-    points: list[dict[str, Any]], metrics: Sequence[str], percent: set[str], env: str
+    points: list[dict[str, Any]], metrics: Sequence[str], percent: set[str], env: str,
+    opponents: bool,
 ) -> list[str]:
+    """Markdown rows of ``points``; an opponent column only where a domain has opponents."""
     labels = {**_DEFAULT_LABELS, **METRIC_LABELS.get(env, {})}
     cartpole = env == "cartpole"
+    head = ["perturbation", "magnitude", "eps", *(["opponent"] if opponents else []), "n"]
     lines = [
-        "| perturbation | magnitude | eps | opponent | n | "
-        + " | ".join(labels.get(m, m) for m in metrics) + " |",
-        "| --- | --- | --- | --- | --- | " + " | ".join("---" for _ in metrics) + " |",
+        "| " + " | ".join(head) + " | " + " | ".join(labels.get(m, m) for m in metrics) + " |",
+        "| " + " | ".join("---" for _ in (*head, *metrics)) + " |",
     ]
     for point in sorted(points, key=lambda p: (p["perturbation"] != "none", p["magnitude"])):
         cells = [
             point["perturbation"],
             f"{point['magnitude']:g}",
             f"{point['eps']:g}",
-            point["opponent"],
+            *([point["opponent"]] if opponents else []),
             str(point["n"]),
         ] + [_fmt(point[m], m in percent, 1 if cartpole or m in percent else 3) for m in metrics]
         lines.append("| " + " | ".join(cells) + " |")
@@ -371,7 +373,7 @@ def _highway_quality_lines(card: dict[str, Any]) -> list[str]:
     return lines
 
 
-_RATES = {"highway": "survival and crash rates"}
+_RATES = {"highway": "survival and crash rates", "cartpole": "balanced and fell rates"}
 _DOMAIN_TEXT = {
     "collision-avoidance": (
         " The paper's own test cases (seed file k, its first cases in order, the other agent's "
@@ -533,14 +535,15 @@ def render_card(card: dict[str, Any]) -> str:
     multi = len(nominal) > 1
     if multi:
         lines += ["### Nominal DQN, no perturbation, per opponent", ""]
-        lines += _table(nominal, metrics, percent, env)
+        lines += _table(nominal, metrics, percent, env, opponents=True)
         lines += ["", "### Perturbations and CARRL", ""]
     shown = {"all", UNBLOCKED, "+".join(PAPER_OPPONENTS)}
-    lines += _table([p for p in points if p["opponent"] in shown], metrics, percent, env)
+    lines += _table([p for p in points if p["opponent"] in shown], metrics, percent, env,
+                    opponents=multi)
     lines += [
         "",
-        "Per-opponent rows of every grid point, per-seed means and standard deviations are in "
-        "the JSON file.",
+        ("Per-opponent rows of every grid point, per-seed" if multi else "Per-seed")
+        + " means and standard deviations are in the JSON file.",
     ]
     lines += ["", "## Quality bar", "", *_quality_lines(card)]
     lines += [

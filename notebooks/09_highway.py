@@ -42,7 +42,6 @@ noise_sigma: float = 4.0  # uniform noise (m, iso) of the trajectory picture and
 
 # %%
 # %matplotlib inline
-import json
 from pathlib import Path
 
 import numpy as np
@@ -51,13 +50,13 @@ import torch
 from IPython.display import Markdown, display
 
 from carrl.attacks import UniformNoise
+from carrl.claims import write_record
 from carrl.defense import CARRLPolicy
 from carrl.envs.highway import SENSED_POSITIONS
 from carrl.evaluate import summarize
 from carrl.highway_plots import highway_curves, highway_trajectories
 from carrl.highway_recording import record_highway
 from carrl.highway_rollouts import highway_rollout
-from carrl.io import atomic_write_text
 from carrl.models import load_model
 from carrl.plots import save_figure
 from carrl.results import RESULTS, load_results, regenerate_command, verify_results
@@ -235,6 +234,7 @@ nominal_point = summary[(summary["sweep"] == "iso") & (summary["perturbation"] =
 key_numbers = {
     "mode": mode,
     "verified_rows": len(fresh),
+    "verified": {"seeds": list(VERIFY["seeds"]), "kinds": VERIFY["kinds"]},
     "shipped_rows": len(rows),
     "model_sha256": sidecar["model_sha256"],
     "nominal": {m: {"mean": float(nominal_point[f"{m}_mean"]),
@@ -244,9 +244,9 @@ key_numbers = {
     "aniso": aniso_record,
     "picture": {"key": [int(k) for k in key], "sigma": noise_sigma, "eps": eps_pic,
                 "dqn": dqn_ep.outcome, "carrl": carrl_ep.outcome},
+    "recording": recording.name,
 }
-atomic_write_text(Path(out_dir) / "records" / "09_highway.json",
-                  json.dumps(key_numbers, indent=1) + "\n")
+write_record(out_dir, "09_highway", key_numbers)
 display(Markdown(
     f"Nominal DQN: crash rate {pct(nominal_point)} %, mean speed "
     f"{nominal_point['speed_mean']:.1f} m/s, reward {nominal_point['reward_mean']:.1f}. "

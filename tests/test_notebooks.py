@@ -22,6 +22,7 @@ import pytest
 
 from carrl.claims import VERDICTS
 from carrl.protocol import grid, swaps
+from carrl.results import load_results as load_shipped_rows
 from carrl.study_results import load_results
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -251,6 +252,44 @@ def check_08(numbers: dict, claims: list[dict], out: Path) -> None:
     _check_claims(claims, 1)
 
 
+def check_09(numbers: dict, claims: list[dict], out: Path) -> None:
+    rows, sidecar = load_shipped_rows("highway")
+    assert numbers["mode"] == "smoke" and numbers["verified"] == {"seeds": [0], "kinds": ["pgd"]}
+    assert numbers["shipped_rows"] == len(rows)
+    assert numbers["model_sha256"] == sidecar["model_sha256"]
+    first = rows[(rows["seed"] == 0) & (rows["episode"] == 0)]
+    assert numbers["verified_rows"] == (first["perturbation"] == "pgd").sum() > 0
+    iso = rows[rows["sweep"] == "iso"]
+    nominal = iso[(iso["perturbation"] == "none") & (iso["eps"] == 0)]
+    assert numbers["nominal"]["collided"]["mean"] == pytest.approx(nominal["collided"].mean())
+    groups = iso.groupby(["perturbation", "magnitude"])
+    assert len(numbers["best_eps"]) == groups.ngroups
+    for point in numbers["best_eps"]:
+        group = groups.get_group((point["perturbation"], point["magnitude"]))
+        crash = group.groupby("eps")["collided"].mean()
+        assert point["dqn_crash_rate"] == pytest.approx(crash[0.0])
+        assert point["best_eps"] > 0
+        assert point["carrl_crash_rate"] == pytest.approx(crash[crash.index > 0].min())
+        for rate, (lo, hi) in ((point["dqn_crash_rate"], point["dqn_crash_ci95"]),
+                               (point["carrl_crash_rate"], point["carrl_crash_ci95"])):
+            assert lo <= rate <= hi
+        assert point["carrl_lower"] == (point["carrl_crash_ci95"][1] < point["dqn_crash_ci95"][0])
+    aniso = rows[rows["sweep"] != "iso"]
+    expected = {f"{k}|{s}" for k, s in aniso[["perturbation", "sweep"]].drop_duplicates()
+                .itertuples(index=False)}
+    assert set(numbers["aniso"]) == expected
+    picture = numbers["picture"]
+    episode = iso[(iso["perturbation"] == "uniform") & (iso["magnitude"] == picture["sigma"])
+                  & (iso["seed"] == picture["key"][0]) & (iso["episode"] == picture["key"][1])]
+    for policy, eps in (("dqn", 0.0), ("carrl", picture["eps"])):
+        collided = bool(episode.loc[episode["eps"] == eps, "collided"].iloc[0])
+        assert picture[policy] == ("crashed" if collided else "survived")
+    assert claims == []
+    for name in ("curves", "trajectories"):
+        assert (out / "figures" / f"09_highway_{name}.png").is_file()
+    assert (out / "recordings" / numbers["recording"]).stat().st_size > 1000
+
+
 RECORD_CHECKS: dict[str, Callable[[dict, list[dict], Path], None]] = {
     "01_certified_bounds": check_01,
     "03_robustness_vs_eps": check_03,
@@ -259,6 +298,7 @@ RECORD_CHECKS: dict[str, Callable[[dict, list[dict], Path], None]] = {
     "06_cartpole": check_06,
     "07_runtime": check_07,
     "08_tightness": check_08,
+    "09_highway": check_09,
 }
 
 
