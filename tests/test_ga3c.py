@@ -18,7 +18,7 @@ from carrl.envs import ga3c_cadrl as G
 from carrl.io import sha256_file
 
 ROOT = Path(__file__).resolve().parents[1]
-FIXTURE = ROOT / "tests" / "data" / "ga3c_cadrl_reference.npz"  # copy of shared/fixtures/
+FIXTURE = ROOT / "tests" / "data" / "ga3c_cadrl_reference.npz"  # provenance: tests/data/README.md
 
 
 def _load_tool():
