@@ -18,7 +18,13 @@ from matplotlib.patches import Rectangle
 
 from carrl.highway_recording import CAR_HALF_SIZE, LANE_WIDTH, LANES
 from carrl.highway_rollouts import HighwayEpisode
-from carrl.plots import _KIND_LABELS, _MAGNITUDE_SYMBOL, _METRIC_LABELS, AGENT_COLORS
+from carrl.plots import (
+    _KIND_LABELS,
+    _MAGNITUDE_SYMBOL,
+    _METRIC_LABELS,
+    AGENT_COLORS,
+    perturbation_panels,
+)
 
 __all__ = ["highway_curves", "highway_trajectories", "snapshot_times"]
 
@@ -127,45 +133,31 @@ def highway_curves(
     "eps"))`` of the shipped highway rows. One line per sweep and magnitude (solid: the first
     sweep, dashed: the others; ``sweep_labels`` names them in the legend).
     """
-    needed = ["sweep", "perturbation", "magnitude", "eps"]
-    needed += [f"{m}_{s}" for m in metrics for s in ("mean", "lo", "hi")]
-    missing = [c for c in needed if c not in summary.columns]
-    if missing or summary.empty:
-        raise ValueError(f"summary lacks column(s) {missing} or is empty")
-    unknown = [k for k in kinds if k not in set(summary["perturbation"])]
-    if unknown:
-        raise ValueError(f"summary has no rows for perturbation(s) {unknown}")
+    fig, panels = perturbation_panels(summary, kinds, metrics,
+                                      keys=("sweep", "perturbation", "magnitude", "eps"),
+                                      panel_size=(4.3, 3.0), labels=_LABELS)
     sweeps = list(dict.fromkeys(summary["sweep"]))
     names = {s: s for s in sweeps} | dict(sweep_labels or {})
-    with sns.axes_style("whitegrid"):
-        fig = Figure(figsize=(4.3 * len(metrics), 3.0 * len(kinds)), layout="constrained")
-        axes = fig.subplots(len(kinds), len(metrics), squeeze=False)
-        letters = iter("abcdefghijklmnopqrstuvwxyz")
-        for row, kind in enumerate(kinds):
-            rows = summary[summary["perturbation"] == kind]
-            magnitudes = sorted(rows["magnitude"].unique())
-            colors = sns.color_palette("rocket_r", len(magnitudes) + 1)[1:]
-            for col, metric in enumerate(metrics):
-                ax = axes[row, col]
-                label, scale = _LABELS.get(metric, (metric, 1.0))
-                for color, magnitude in zip(colors, magnitudes, strict=True):
-                    for i, sweep in enumerate(sweeps):
-                        line = rows[(rows["magnitude"] == magnitude)
-                                    & (rows["sweep"] == sweep)].sort_values("eps")
-                        if line.empty:
-                            continue
-                        mean = line[f"{metric}_mean"].to_numpy() * scale
-                        err = np.stack([mean - line[f"{metric}_lo"].to_numpy() * scale,
-                                        line[f"{metric}_hi"].to_numpy() * scale - mean])
-                        text = names[sweep] if kind == "none" else \
-                            f"{_MAGNITUDE_SYMBOL[kind]} = {magnitude:g} m, {names[sweep]}"
-                        ax.errorbar(line["eps"] * (1 + 0.02 * i), mean, yerr=err, color=color,
-                                    ls="-" if i == 0 else "--", marker="o" if i == 0 else "s",
-                                    ms=4, capsize=2, label=text)
-                ax.set_xlabel(xlabel)
-                ax.set_ylabel(label)
-                ax.set_title(f"({next(letters)}) {label.split(' (')[0]}, "
-                             f"{_KIND_LABELS.get(kind, kind)}", fontsize="medium")
-                if col == 0:
-                    ax.legend(fontsize="x-small")
+    for panel in panels:
+        ax, kind, metric, scale = panel.ax, panel.kind, panel.metric, panel.scale
+        for color, magnitude in zip(panel.colors, panel.magnitudes, strict=True):
+            for i, sweep in enumerate(sweeps):
+                line = panel.rows[(panel.rows["magnitude"] == magnitude)
+                                  & (panel.rows["sweep"] == sweep)].sort_values("eps")
+                if line.empty:
+                    continue
+                mean = line[f"{metric}_mean"].to_numpy() * scale
+                err = np.stack([mean - line[f"{metric}_lo"].to_numpy() * scale,
+                                line[f"{metric}_hi"].to_numpy() * scale - mean])
+                text = names[sweep] if kind == "none" else \
+                    f"{_MAGNITUDE_SYMBOL[kind]} = {magnitude:g} m, {names[sweep]}"
+                ax.errorbar(line["eps"] * (1 + 0.02 * i), mean, yerr=err, color=color,
+                            ls="-" if i == 0 else "--", marker="o" if i == 0 else "s",
+                            ms=4, capsize=2, label=text)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(panel.label)
+        ax.set_title(f"({panel.letter}) {panel.label.split(' (')[0]}, "
+                     f"{_KIND_LABELS.get(kind, kind)}", fontsize="medium")
+        if panel.col == 0:
+            ax.legend(fontsize="x-small")
     return fig

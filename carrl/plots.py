@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -172,7 +173,8 @@ _KIND_LABELS = {"fgst": "FGST attack", "pgd": "PGD attack", "uniform": "uniform 
 _MAGNITUDE_SYMBOL = {"fgst": "eps_adv", "pgd": "eps_adv", "uniform": "sigma", "none": ""}
 
 
-def _require_columns(df: pd.DataFrame, columns: Iterable[str], what: str) -> None:
+def require_columns(df: pd.DataFrame, columns: Iterable[str], what: str) -> None:
+    """A table a plot reads has these columns and rows (else a ValueError naming them)."""
     missing = [column for column in columns if column not in df.columns]
     if missing:
         raise ValueError(f"{what} lacks column(s) {missing}; has {list(df.columns)}")
@@ -207,7 +209,7 @@ def training_curves(logs: Mapping[str, pd.DataFrame]) -> Figure:
         fig = Figure(figsize=(6.0 * len(logs), 3.8), layout="constrained")
         axes = fig.subplots(1, len(logs), squeeze=False)[0]
         for ax, (name, log) in zip(axes, logs.items(), strict=True):
-            _require_columns(log, ("timesteps", "exploration_rate", "mean_reward_100"), name)
+            require_columns(log, ("timesteps", "exploration_rate", "mean_reward_100"), name)
             steps = log["timesteps"] / 1e3
             if name != "cartpole" and {"goal_rate_100", "collision_rate_100"} <= set(log.columns):
                 ax.plot(steps, 100 * log["goal_rate_100"], label="goal reached")
@@ -242,7 +244,7 @@ def q_bounds_per_action(table: pd.DataFrame, actions_deg: Sequence[float] | None
     argmax and the argmax of every lower bound are marked.
     """
 
-    _require_columns(table, ("method", "action", "value"), "q-value table")
+    require_columns(table, ("method", "action", "value"), "q-value table")
     methods = list(dict.fromkeys(table["method"]))
     palette = dict(zip(methods, sns.color_palette("colorblind", len(methods)), strict=True))
     markers = dict(zip(methods, "o^sDvP*X", strict=False))
@@ -287,6 +289,61 @@ def _dodges(n: int, x: pd.Series) -> np.ndarray:
     return (np.arange(n) - (n - 1) / 2) * 0.006 * span
 
 
+@dataclass(frozen=True)
+class Panel:
+    """One panel of a perturbation x metric grid: its axes and the summary rows it shows."""
+
+    ax: Axes
+    kind: str
+    metric: str
+    col: int
+    letter: str
+    label: str
+    scale: float
+    rows: pd.DataFrame
+    magnitudes: list[float]
+    colors: list[tuple[float, float, float]]
+
+
+def perturbation_panels(
+    summary: pd.DataFrame,
+    kinds: Sequence[str],
+    metrics: Sequence[str],
+    *,
+    keys: Sequence[str] = ("perturbation", "magnitude", "eps"),
+    panel_size: tuple[float, float] = (4.3, 3.2),
+    labels: Mapping[str, tuple[str, float]] | None = None,
+) -> tuple[Figure, list[Panel]]:
+    """A figure with a row of panels per perturbation kind and a column per metric.
+
+    Checks that ``summary`` (``carrl.evaluate.summarize`` output) has ``keys``, the metrics'
+    ``_mean/_lo/_hi`` columns and rows for every kind; each panel carries its kind's rows, their
+    magnitudes in order with one colour each, and the metric's label and scale (``labels``,
+    default the sweep metrics'), so every curve figure of a sweep reads the same way.
+    """
+    needed = [*keys, *(f"{m}_{s}" for m in metrics for s in ("mean", "lo", "hi"))]
+    require_columns(summary, needed, "summary")
+    unknown = [kind for kind in kinds if kind not in set(summary["perturbation"])]
+    if unknown:
+        raise ValueError(f"summary has no rows for perturbation(s) {unknown}")
+    labels = _METRIC_LABELS if labels is None else labels
+    width, height = panel_size
+    letters = iter("abcdefghijklmnopqrstuvwxyz")
+    panels = []
+    with sns.axes_style("whitegrid"):
+        fig = Figure(figsize=(width * len(metrics), height * len(kinds)), layout="constrained")
+        axes = fig.subplots(len(kinds), len(metrics), squeeze=False)
+    for row, kind in enumerate(kinds):
+        rows = summary[summary["perturbation"] == kind]
+        magnitudes = sorted(rows["magnitude"].unique())
+        colors = sns.color_palette("rocket_r", len(magnitudes) + 1)[1:]
+        for col, metric in enumerate(metrics):
+            label, scale = labels.get(metric, (metric, 1.0))
+            panels.append(Panel(axes[row, col], kind, metric, col, next(letters), label, scale,
+                                rows, magnitudes, colors))
+    return fig, panels
+
+
 def robustness_vs_eps(
     summary: pd.DataFrame,
     kinds: Sequence[str] = ("fgst", "uniform"),
@@ -301,35 +358,20 @@ def robustness_vs_eps(
     Error bars are the 95 % bootstrap intervals.
     """
 
-    needed = ["perturbation", "magnitude", "eps"]
-    needed += [f"{m}_{s}" for m in metrics for s in ("mean", "lo", "hi")]
-    _require_columns(summary, needed, "summary")
-    unknown = [kind for kind in kinds if kind not in set(summary["perturbation"])]
-    if unknown:
-        raise ValueError(f"summary has no rows for perturbation(s) {unknown}")
-    width, height = panel_size
-    with sns.axes_style("whitegrid"):
-        fig = Figure(figsize=(width * len(metrics), height * len(kinds)), layout="constrained")
-        axes = fig.subplots(len(kinds), len(metrics), squeeze=False)
-        letters = iter("abcdefghijklmnop")
-        for row, kind in enumerate(kinds):
-            rows = summary[summary["perturbation"] == kind]
-            magnitudes = sorted(rows["magnitude"].unique())
-            colors = sns.color_palette("rocket_r", len(magnitudes) + 1)[1:]
-            for col, metric in enumerate(metrics):
-                ax = axes[row, col]
-                label, scale = _METRIC_LABELS.get(metric, (metric, 1.0))
-                dodges = _dodges(len(magnitudes), rows["eps"])
-                for color, dodge, magnitude in zip(colors, dodges, magnitudes, strict=True):
-                    line = rows[rows["magnitude"] == magnitude].sort_values("eps")
-                    _band(ax, line["eps"], line[f"{metric}_mean"], line[f"{metric}_lo"],
-                          line[f"{metric}_hi"], f"{magnitude:g} m", color, scale, dodge)
-                ax.set_xlabel("robustness eps (m)")
-                ax.set_ylabel(label)
-                ax.set_title(f"({next(letters)}) {label.split(' (')[0]} under "
-                             f"{_KIND_LABELS.get(kind, kind)}", fontsize="medium")
-                ax.legend(title=_MAGNITUDE_SYMBOL.get(kind, "magnitude"), fontsize="small",
-                          title_fontsize="small")
+    fig, panels = perturbation_panels(summary, kinds, metrics, panel_size=panel_size)
+    for panel in panels:
+        ax = panel.ax
+        dodges = _dodges(len(panel.magnitudes), panel.rows["eps"])
+        for color, dodge, magnitude in zip(panel.colors, dodges, panel.magnitudes, strict=True):
+            line = panel.rows[panel.rows["magnitude"] == magnitude].sort_values("eps")
+            _band(ax, line["eps"], line[f"{panel.metric}_mean"], line[f"{panel.metric}_lo"],
+                  line[f"{panel.metric}_hi"], f"{magnitude:g} m", color, panel.scale, dodge)
+        ax.set_xlabel("robustness eps (m)")
+        ax.set_ylabel(panel.label)
+        ax.set_title(f"({panel.letter}) {panel.label.split(' (')[0]} under "
+                     f"{_KIND_LABELS.get(panel.kind, panel.kind)}", fontsize="medium")
+        ax.legend(title=_MAGNITUDE_SYMBOL.get(panel.kind, "magnitude"), fontsize="small",
+                  title_fontsize="small")
     return fig
 
 
@@ -347,7 +389,7 @@ def metric_vs_eps(
     """
 
     needed = ["perturbation", "magnitude", "eps"] + [f"{metric}_{s}" for s in ("mean", "lo", "hi")]
-    _require_columns(summary, needed, "summary")
+    require_columns(summary, needed, "summary")
     label, scale = _METRIC_LABELS.get(metric, (metric, 1.0))
     groups = list(summary.groupby(["perturbation", "magnitude"], sort=True))
     with sns.axes_style("whitegrid"):
@@ -380,7 +422,7 @@ def best_eps_vs_magnitude(best: pd.DataFrame, kinds: Sequence[str] = ("fgst", "u
     Pearson's r (undefined, and not drawn, when either variable is constant).
     """
 
-    _require_columns(best, ("perturbation", "magnitude", "best_eps", "best_eps_lo",
+    require_columns(best, ("perturbation", "magnitude", "best_eps", "best_eps_lo",
                             "best_eps_hi"), "best-eps table")
     with sns.axes_style("whitegrid"):
         fig = Figure(figsize=(5.0 * len(kinds), 3.8), layout="constrained")
@@ -416,7 +458,7 @@ def runtime_bars(timings: pd.DataFrame) -> Figure:
     batch size, log scale.
     """
 
-    _require_columns(timings, ("what", "batch", "ms"), "timings")
+    require_columns(timings, ("what", "batch", "ms"), "timings")
     batches = sorted(timings["batch"].unique())
     order = list(dict.fromkeys(timings["what"]))
     with sns.axes_style("whitegrid"):
@@ -447,7 +489,7 @@ def bound_tightness(gaps: pd.DataFrame) -> Figure:
     worst case). Means with seeded 95 % bootstrap intervals (seaborn), log scales.
     """
 
-    _require_columns(gaps, ("eps", "method", "gap", "relative_gap"), "gap table")
+    require_columns(gaps, ("eps", "method", "gap", "relative_gap"), "gap table")
     with sns.axes_style("whitegrid"):
         fig = Figure(figsize=(11.0, 4.0), layout="constrained")
         ax_gap, ax_ratio = fig.subplots(1, 2)

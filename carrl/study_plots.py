@@ -14,6 +14,8 @@ import pandas as pd
 import seaborn as sns
 from matplotlib.figure import Figure
 
+from carrl.plots import require_columns
+
 __all__ = ["distribution_strip", "recovery_vs_diagnosis", "reward_vs_eps_per_network",
            "scalar_vs_scaled"]
 
@@ -21,13 +23,6 @@ SHIPPED_COLOR = "#d62728"
 KIND_TITLES = {"scalar": "scalar eps (all four observations)",
                "scaled": "per-dimension eps (proportional to each observation's std)"}
 
-
-def _require(df: pd.DataFrame, columns: Sequence[str], what: str) -> None:
-    missing = [c for c in columns if c not in df.columns]
-    if missing:
-        raise ValueError(f"{what} lacks columns {missing}; has {list(df.columns)}")
-    if df.empty:
-        raise ValueError(f"{what} is empty")
 
 
 def reward_vs_eps_per_network(long: pd.DataFrame, shipped_seed: int | None = None,
@@ -37,7 +32,7 @@ def reward_vs_eps_per_network(long: pd.DataFrame, shipped_seed: int | None = Non
     ``long``: ``recovery_table`` rows (``seed, eps_kind, eps, noisy, carrl``). The thick black
     line is the median over networks; ``paper``: ``(eps, value, label)`` crosses.
     """
-    _require(long, ["seed", "eps_kind", "eps", "noisy", "carrl"], "recovery table")
+    require_columns(long, ["seed", "eps_kind", "eps", "noisy", "carrl"], "recovery table")
     kinds = [k for k in KIND_TITLES if k in set(long["eps_kind"])]
     eps = np.sort(long["eps"].unique())
     grid = np.concatenate([[0.0], eps])
@@ -78,7 +73,7 @@ def distribution_strip(networks: pd.DataFrame, shipped_seed: int | None = None,
     """
     columns = {"nominal": "DQN, no noise", "noisy": "DQN, noise", "carrl_paper":
                "CARRL eps = 0.05, noise", "best_carrl": "CARRL best eps, noise"}
-    _require(networks, ["seed", *columns], "per-network table")
+    require_columns(networks, ["seed", *columns], "per-network table")
     rng = np.random.default_rng(0)  # jitter only
     with sns.axes_style("whitegrid"):
         fig = Figure(figsize=(7.0, 4.0), layout="constrained")
@@ -110,7 +105,7 @@ def recovery_vs_diagnosis(networks: pd.DataFrame, xs: Sequence[tuple[str, str]],
 
     ``xs``: ``(column, axis label)`` pairs. The dashed line is recovery 0.5 (half the loss).
     """
-    _require(networks, ["seed", y, *[c for c, _ in xs]], "per-network table")
+    require_columns(networks, ["seed", y, *[c for c, _ in xs]], "per-network table")
     with sns.axes_style("whitegrid"):
         fig = Figure(figsize=(4.3 * len(xs), 3.8), layout="constrained")
         axes = np.atleast_1d(fig.subplots(1, len(xs), sharey=True))
@@ -132,7 +127,7 @@ def scalar_vs_scaled(long: pd.DataFrame, eps: Sequence[float]) -> Figure:
     """CARRL's gain over the noisy DQN (steps) with the per-dimension eps against the scalar eps,
     one point per network and eps (in steps rather than recovery shares, which a network with a
     small noise loss blows up)."""
-    _require(long, ["seed", "eps_kind", "eps", "noisy", "carrl"], "recovery table")
+    require_columns(long, ["seed", "eps_kind", "eps", "noisy", "carrl"], "recovery table")
     gain = long.assign(gain=long["carrl"] - long["noisy"])
     wide = gain.pivot_table(index=["seed", "eps"], columns="eps_kind", values="gain")
     with sns.axes_style("whitegrid"):
