@@ -235,7 +235,7 @@ CARTPOLE_SETTING: dict[str, Any] = {
     "p": math.inf,
     "net_arch": (4, 4),
 }
-"""The paper's CartPole setting (Sec. 4.2) as the CartPole page's parameters."""
+"""The paper's CartPole setting (Sec. 5.2) as the CartPole page's parameters."""
 
 
 def setting_differences(parameters: Mapping[str, Any],
@@ -297,7 +297,7 @@ CLAIMS: dict[str, str] = {
     "fig6_eps1": "the agent \"runs away\" from the obstacle and never reaches the goal, also "
                  "seen in Fig. 6(f) [eps = 1.0]",
 }
-"""The paper's claims checked by the Fig. 3-6 pages, quoted (Sec. 4.1 and the captions)."""
+"""The paper's claims checked by the Fig. 3-6 pages, quoted (Sec. 5.1 and the captions)."""
 
 
 CARTPOLE_CLAIMS: dict[str, str] = {
@@ -312,4 +312,4 @@ CARTPOLE_CLAIMS: dict[str, str] = {
                   "substantially different scales [...] motivating our extension with eps as a "
                   "vector",
 }
-"""The paper's CartPole claims (Sec. 4.2) and its motivation of a vector eps (Sec. 1), quoted."""
+"""The paper's CartPole claims (Sec. 5.2) and its motivation of a vector eps (Sec. 1), quoted."""

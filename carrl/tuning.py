@@ -1,6 +1,6 @@
 """Hyperparameter search for the CartPole DQN, the paper's way: Bayesian optimisation.
 
-The paper's CartPole DQN (Sec. 4.2, 2 hidden layers of 4 units) has "hyperparameters found via
+The paper's CartPole DQN (Sec. 5.2, 2 hidden layers of 4 units) has "hyperparameters found via
 Bayesian Optimization" on the training reward. Here: optuna's TPE sampler (seeded) over the DQN
 hyperparameters in ``SEARCH_SPACE``, the 2 x 4 network fixed, on a nominal training-reward
 objective, never on CARRL's result and never on the evaluation seeds 0-4.

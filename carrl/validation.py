@@ -28,7 +28,7 @@ VALIDATION_SEEDS = (100, 101, 102, 103, 104)
 """Held-out seeds for the search objective and the selection rule (disjoint from 0-4)."""
 
 NOISE_SIGMA = 0.25
-"""The paper's CartPole noise: uniform, sigma = 0.25 on all four observations (Sec. 4.2)."""
+"""The paper's CartPole noise: uniform, sigma = 0.25 on all four observations (Sec. 5.2)."""
 
 
 def check_seeds(seeds: Sequence[int]) -> tuple[int, ...]:

@@ -21,7 +21,7 @@
 # it observes; ε = 0 is the nominal DQN. Reward is the sparse episode reward: +1 at the goal,
 # -0.25 on collision, 0 on a timeout.
 #
-# **Protocol** (`carrl.protocol`, the paper's Sec. 4.1 in `full` mode): every point averages
+# **Protocol** (`carrl.protocol`, the paper's Sec. 5.1 in `full` mode): every point averages
 # 5 seeds x 100 episodes of the paper's own test cases (seed file k, its first 100 cases in
 # order), the other agent's policy cycling with the case index over static, non-cooperative,
 # ORCA and GA3C-CADRL; the same episodes at every point (common random numbers).

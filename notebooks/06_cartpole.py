@@ -13,7 +13,7 @@
 # %% [markdown]
 # # CartPole: the paper's three numbers, and the distribution over networks
 #
-# The paper's second domain (Sec. 4.2): CartPole, reward = steps balanced (at most 200), a DQN
+# The paper's second domain (Sec. 5.2): CartPole, reward = steps balanced (at most 200), a DQN
 # with 2 hidden layers of 4 units whose "hyperparameters [...] were found via Bayesian
 # Optimization". Without noise it balanced **199** steps; under uniform noise σ = 0.25 on *all
 # four* observations **141**; CARRL with ε = 0.05 recovered **180** under the same noise.
@@ -286,18 +286,18 @@ hypothesis = correlations[(correlations["eps"] == "scalar")
 rho = Estimate(hypothesis["rho"], hypothesis["ci_lo"], hypothesis["ci_hi"])
 share = {kind: Estimate(frac[kind]["fraction"], *frac[kind]["ci"]) for kind in frac}
 claims = [
-    Claim.judged("Sec. 4.2", CARTPOLE_CLAIMS["nominal"],
+    Claim.judged("Sec. 5.2", CARTPOLE_CLAIMS["nominal"],
                  f"{mine['nominal'].text(digits=1)} (paper 199)",
                  at_least(mine["nominal"], 195, 180), "the shipped network's nominal reward"),
-    Claim.judged("Sec. 4.2", CARTPOLE_CLAIMS["noise"],
+    Claim.judged("Sec. 5.2", CARTPOLE_CLAIMS["noise"],
                  f"{mine['noisy'].text(digits=1)} vs {mine['nominal'].text(digits=1)} (paper "
                  "141 vs 199)", lower_than(mine["noisy"], mine["nominal"]),
                  "the shipped network under noise against its nominal reward"),
-    Claim.judged("Sec. 4.2", CARTPOLE_CLAIMS["carrl"],
+    Claim.judged("Sec. 5.2", CARTPOLE_CLAIMS["carrl"],
                  f"{mine['carrl_paper'].text(digits=1)} vs {mine['noisy'].text(digits=1)} "
                  "(paper 180 vs 141)", higher_than(mine["carrl_paper"], mine["noisy"]),
                  "the shipped network: CARRL at ε = 0.05 against the DQN, both under noise"),
-    Claim.judged("Sec. 4.2", CARTPOLE_CLAIMS["generalize"],
+    Claim.judged("Sec. 5.2", CARTPOLE_CLAIMS["generalize"],
                  f"{frac['scalar']['k']} of {frac['scalar']['n']} networks recover half the "
                  f"loss ({share['scalar'].text(digits=2)})",
                  holds_typically(share["scalar"], frac["scalar"]["k"]),

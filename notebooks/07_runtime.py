@@ -13,7 +13,7 @@
 # %% [markdown]
 # # Runtime of a certified decision
 #
-# The paper (Sec. 4): "querying the policy took ~20 ms. One forward pass with certified bounds
+# The paper (Sec. 5.1): "querying the policy took ~20 ms. One forward pass with certified bounds
 # took ~2 ms, which compares to a forward pass of our nominal DQN of ~1 ms. In our
 # implementation, we inefficiently query the network once for each of the 11 actions. The
 # runtime could be reduced by parallelizing the action queries."
@@ -150,15 +150,15 @@ comparison = pd.DataFrame(
            "one CARRL decision"])
 display(comparison.round(3))
 claims = [
-    Claim.judged("Sec. 4 runtime", "One forward pass with certified bounds took ~2ms, which "
+    Claim.judged("Sec. 5.1 runtime", "One forward pass with certified bounds took ~2ms, which "
                  "compares to a forward pass of our nominal DQN of ~1ms",
                  f"{pass_ratio:.1f}x nominal", at_most(Estimate.exact(pass_ratio), 2.0, 4.0, "x"),
                  "Fast-Lin pass / nominal pass, batch 1"),
-    Claim.judged("Sec. 4 runtime", "querying the policy took ~20ms",
+    Claim.judged("Sec. 5.1 runtime", "querying the policy took ~20ms",
                  f"{decision_ratio:.1f}x nominal",
                  at_most(Estimate.exact(decision_ratio), 20.0, 40.0, "x"),
                  "CARRL decision / nominal pass, batch 1"),
-    Claim.judged("Sec. 4 runtime", "The runtime could be reduced by parallelizing the action "
+    Claim.judged("Sec. 5.1 runtime", "The runtime could be reduced by parallelizing the action "
                  "queries", f"{queries_ratio:.1f}x faster",
                  at_most(Estimate.exact(1.0 / queries_ratio), 0.2, 1.0),
                  "time of one pass over all actions / time of 11 queries, batch 1"),

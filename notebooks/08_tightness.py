@@ -138,7 +138,7 @@ fl = lower[lower["method"] == METHODS["fast-lin"]].set_index(["eps", "state", "a
 tighter = int((crown["gap"] < fl.loc[crown.index, "gap"] - 1e-9).sum())
 looser = int((crown["gap"] > fl.loc[crown.index, "gap"] + 1e-9).sum())
 claims = [Claim.judged(
-    "Sec. 2 (Fast-Lin)", "its bound has been shown to be within 10% error of the true bound",
+    "Sec. 1 (Fast-Lin)", "its bound has been shown to be within 10% error of the true bound",
     f"median {100 * median.mean:.1f} % [{100 * median.lo:.1f}, {100 * median.hi:.1f}]",
     at_most(median, 0.10, 0.35), "Fast-Lin's median relative gap of the lower bound")]
 display(claims_table(claims))

@@ -1,6 +1,6 @@
 """The paper's own collision-avoidance test cases (5 seed files x 500 cases, shipped data).
 
-The paper's protocol (Sec. 4.1): every data point averages 5 x 100 episodes "initialized with the
+The paper's protocol (Sec. 5.1): every data point averages 5 x 100 episodes "initialized with the
 same 5 random seeds". The reference environment's CARRL evaluation reads seed file ``k`` and
 plays its cases in order, case ``i`` meeting the opponent ``opponents[i % len(opponents)]``. So
 the paper-protocol evaluation here is: seed ``k`` in 0-4, its first ``n`` cases in order, the
