@@ -133,7 +133,7 @@ for (kind, magnitude), point in iso.groupby(["perturbation", "magnitude"], sort=
         "carrl_lower": lower, "dqn_speed": float(dqn["speed_mean"]),
         "carrl_speed": float(best["speed_mean"]),
     })
-display(pd.DataFrame(table))
+display(pd.DataFrame(table).set_index(["perturbation", "magnitude (m)"]))
 
 # %% [markdown]
 # ## Scalar vs per-component ε (aniso)

@@ -223,8 +223,9 @@ def test_verification_passes_and_catches_a_tampered_row(shipped_rows) -> None:
     with_none = [s for s in R.RESULTS["highway"].sweeps.values() if "none" in s["perturbations"]]
     assert len(fresh) == sum(len(s["eps"]) for s in with_none)
     tampered = rows.copy()
-    hit = (tampered["perturbation"] == "none") & (tampered["seed"] == 0) \
-        & (tampered["episode"] == 0) & (tampered["eps"] == tampered["eps"].max())
+    iso = tampered["sweep"] == "iso"
+    hit = iso & (tampered["perturbation"] == "none") & (tampered["seed"] == 0) \
+        & (tampered["episode"] == 0) & (tampered["eps"] == tampered.loc[iso, "eps"].max())
     assert hit.sum() == 1
     tampered.loc[hit, "reward"] += 0.5
     with pytest.raises(R.StaleResultsError, match="carrl results highway --regenerate"):
