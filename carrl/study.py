@@ -139,7 +139,8 @@ def study_config(search: str | os.PathLike[str] | None = None,
             f"({settings['select_episodes']} held-out episodes) is kept."
         ),
     )
-    return config, {"search": str(path), "sha256": sha256_file(path), "trial": best["number"],
+    # The file's name and digest identify the search record (its folder is this machine's).
+    return config, {"search": path.name, "sha256": sha256_file(path), "trial": best["number"],
                     "value": best["value"]}
 
 
