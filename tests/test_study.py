@@ -10,6 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
+from nets import tiny_cartpole_config  # tests/nets.py
 from scipy import stats
 from torch import nn
 
@@ -27,22 +28,16 @@ from carrl.io import sha256_file
 from carrl.train import get_config
 
 
-def _tiny_config():
-    base = get_config("cartpole")
-    return replace(base, total_timesteps=400, select_every=200, select_episodes=1,
-                   dqn={**base.dqn, "learning_starts": 100, "train_freq": 50, "gradient_steps": 5})
-
-
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     folder = tmp_path_factory.mktemp("study")
-    runs = S.train_networks(_tiny_config(), [0, 1], folder, workers=2, progress=False)
+    runs = S.train_networks(tiny_cartpole_config(400), [0, 1], folder, workers=2, progress=False)
     assert [r["seed"] for r in runs] == [0, 1]
     return folder
 
 
 def test_training_runner_resumes_and_keeps_one_config(run_dir: Path) -> None:
-    config = _tiny_config()
+    config = tiny_cartpole_config(400)
     digests = {s: sha256_file(run_dir / f"seed_{s:02d}" / "cartpole_dqn.zip") for s in (0, 1)}
     runs = S.train_networks(config, [0, 1, 2], run_dir, workers=1, progress=False)
     assert [r["seed"] for r in runs] == [2]  # 0 and 1 were skipped

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
+from nets import tiny_cartpole_config  # tests/nets.py
 
 from carrl import study as S
 from carrl import study_eval as E
@@ -33,17 +33,11 @@ TINY = E.EvalProtocol(seeds=(0,), episodes=3)  # what the CLI call below runs
 POINTS = 2 * len(E.EVAL_EPS + (0,)) + len(E.EVAL_EPS + (0,))  # scalar none + noise, scaled
 
 
-def _tiny_config():
-    base = get_config("cartpole")
-    return replace(base, total_timesteps=300, select_every=150, select_episodes=1,
-                   dqn={**base.dqn, "learning_starts": 100, "train_freq": 50, "gradient_steps": 5})
-
-
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Two tiny networks, validated, selected and evaluated on 1 seed x 3 episodes."""
     folder = tmp_path_factory.mktemp("study-eval")
-    S.train_networks(_tiny_config(), [0, 1], folder, workers=1, progress=False)
+    S.train_networks(tiny_cartpole_config(300), [0, 1], folder, workers=1, progress=False)
     S.validate_networks(folder, episodes_per_seed=2, progress=False)
     assert S.main(["select", "--run-dir", str(folder), "--threshold", "0"]) == 0
     assert S.main(["evaluate", "--run-dir", str(folder), "--episodes", "3", "--eval-seeds", "0",
