@@ -66,7 +66,7 @@ def dual_norm_term(c: np.ndarray, eps: np.ndarray, q: float) -> np.ndarray:
             return eps @ size.T
         if len(eps) == 1:
             return size @ eps[0]
-        return (size @ eps[:, :, None])[:, :, 0]
+        return np.matvec(size, eps)
     scaled = c * eps[:, None, :]
     if q == 2.0:
         return np.sqrt(np.square(scaled).sum(-1))

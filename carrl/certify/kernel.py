@@ -206,4 +206,4 @@ def matvec(A: np.ndarray, v: np.ndarray) -> np.ndarray:
         return A @ v
     if A.ndim == 2:
         return v @ A.T
-    return (A @ v[:, :, None])[:, :, 0]
+    return np.matvec(A, v)

@@ -19,6 +19,7 @@ layers.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -62,6 +63,25 @@ RELAXATIONS = {r.name: r for r in (FAST_LIN, CROWN)}
 _TINY = {t: np.finfo(t).tiny for t in (np.float32, np.float64)}  # finfo costs microseconds
 
 
+@functools.lru_cache(maxsize=16)
+def _filled(shape: tuple[int, ...], dtype: np.dtype, value: float) -> np.ndarray:
+    """A read-only array of ``value``.
+
+    numpy's ``maximum`` and ``minimum`` against an array of the same shape run two to four
+    times faster than against a scalar (numpy 2.4, both at batch 1 and on large arrays). Zeros
+    come from ``calloc``: the pages are never written, so the large ones cost no memory.
+    """
+    return _read_only(np.zeros(shape, dtype) if value == 0 else np.full(shape, value, dtype))
+
+
+def _positive_part(a: np.ndarray) -> np.ndarray:
+    return np.maximum(a, _filled(a.shape, a.dtype, 0.0))
+
+
+def _negative_part(a: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    return np.minimum(a, _filled(a.shape, a.dtype, 0.0), out=out)
+
+
 @dataclass(frozen=True, eq=False)
 class _Relu:
     """One layer's ReLU lines on ``[l, u]`` (eq. 2): ``alpha z <= relu(z) <= D (z - l)``.
@@ -78,8 +98,8 @@ class _Relu:
 
 
 def _relax(lower: np.ndarray, upper: np.ndarray, relaxation: Relaxation, k: int) -> _Relu:
-    u_pos = np.maximum(upper, 0)
-    l_neg = np.minimum(lower, 0)
+    u_pos = _positive_part(upper)
+    l_neg = _negative_part(lower)
     width = u_pos - l_neg
     if not width.max() < math.inf:  # also False for NaN
         raise ValueError(
@@ -87,7 +107,7 @@ def _relax(lower: np.ndarray, upper: np.ndarray, relaxation: Relaxation, k: int)
             "large for this network (the ReLU lines would be unsound)"
         )
     # u / (u - l): 1 where l >= 0 (l_neg = 0), 0 where u <= 0; 0/0 only if l = u = 0 (relu = 0).
-    D = u_pos / np.maximum(width, _TINY[width.dtype.type])
+    D = u_pos / np.maximum(width, _filled(width.shape, width.dtype, _TINY[width.dtype.type]))
     if relaxation.shares_lines:
         return _Relu(D, D, None, l_neg)
     alpha = relaxation.lower_slope(lower, upper, D)
@@ -124,15 +144,24 @@ _FIXED_ENTRIES = 1 << 22
 class _FixedRows:
     """The rows ``c`` of ``W^(k)`` (or ``[W^(k); -W^(k)]``) and their products with ``W^(k-1)``.
 
-    ``c_T``, ``pos_T``, ``neg_T``: ``c``, ``c+``, ``c-`` transposed, ``(n_j, R)``; ``K``:
-    ``c o W^(j)`` (Fast-Lin) or ``[c+ o W^(j); c- o W^(j)]`` (CROWN), ``(1 or 2 n_j, R, n_{j-1})``
-    with ``(c o W)[i, r, :] = c[r, i] W[i, :]``.
+    ``c_T``, ``pos_T``, ``neg_T``: ``c``, ``c+``, ``c-`` transposed, ``(n_j, R)``; ``signs_T``:
+    ``[c+; c-]`` transposed, ``(2 n_j, R)``; ``K``: ``c o W^(j)`` (Fast-Lin) or
+    ``[c+ o W^(j); c- o W^(j)]`` (CROWN), ``(1 or 2 n_j, R, n_{j-1})`` with
+    ``(c o W)[i, r, :] = c[r, i] W[i, :]``.
     """
 
     c_T: np.ndarray
     pos_T: np.ndarray
     neg_T: np.ndarray
+    signs_T: np.ndarray
     K: np.ndarray
+
+    def flat(self, net: PreparedNet, key: tuple, columns: np.ndarray | None) -> np.ndarray:
+        """``K`` as ``(len(K), R n)`` over the moving ``columns`` (made once per columns)."""
+        if columns is None:
+            return self.K.reshape(len(self.K), -1)
+        return net.derived((*key, columns.tobytes()), lambda: _read_only(
+            self.K[:, :, columns].reshape(len(self.K), -1)))
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:
@@ -155,32 +184,34 @@ def _fixed_rows(net: PreparedNet, k: int, shared: bool) -> _FixedRows | None:
             return part.T[:, :, None] * nxt[:, None, :]
 
         K = outer(c) if shared else np.concatenate([outer(pos), outer(neg)])
-        return _FixedRows(*(_read_only(a) for a in (c.T, pos.T, neg.T, K)))
+        signs = np.concatenate([pos, neg], axis=1)
+        return _FixedRows(*(_read_only(a) for a in (c.T, pos.T, neg.T, signs.T, K)))
 
     return net.derived(("fixed rows", k, shared), make)
 
 
-def _substitute_fixed(rows: _Rows, r: _Relu, fixed: _FixedRows, nxt_const: np.ndarray,
-                      columns: np.ndarray | None) -> None:
+def _substitute_fixed(rows: _Rows, r: _Relu, fixed: _FixedRows, flat_K: np.ndarray,
+                      nxt_const: np.ndarray) -> None:
     """``_substitute`` for the first step, where ``c`` is ``W^(k)``'s rows: one matrix product.
 
     ``A^(j) W^(j) = (c+ diag(alpha) + c- diag(D)) W^(j) = [alpha | D] [c+ o W^(j); c- o W^(j)]``
-    (Fast-Lin: ``D (c o W^(j))``) with the products made once per snapshot, so no batch-sized
-    ``A^(j)`` is formed; the constants are products of the batch's slopes with the fixed rows.
-    ``columns``: the moving inputs, where the next weights are ``W^(1)``'s moving columns.
+    (Fast-Lin: ``D (c o W^(j))``) with the products made once per snapshot (``flat_K``, over the
+    moving columns where the next weights are ``W^(1)``'s), so no batch-sized ``A^(j)`` is
+    formed. The constants are products of the batch's slopes with the fixed rows: CROWN's
+    ``c+ alpha b + c- D (b - l)`` in one product ``([alpha | D] o [b | b - l]) [c+; c-]``.
     """
-    K = fixed.K if columns is None else fixed.K[:, :, columns]
-    shared = rows.upper_const is not None
-    X = r.D if shared else np.concatenate([r.alpha, r.D], axis=1)
-    d_l = r.D * r.l_neg  # D l: the upper line's intercept is -D l (>= 0)
-    h = d_l @ fixed.neg_T  # c- (D l) = A^(j) H^(j) of the lower bound
-    if shared:
+    R = fixed.c_T.shape[1]
+    if rows.upper_const is not None:  # Fast-Lin: lower and upper share A^(j) = c diag(D)
+        X = r.D
+        d_l = r.D * r.l_neg  # D l: the upper line's intercept is -D l (>= 0)
         a_b = (r.D * nxt_const) @ fixed.c_T
-        rows.upper_const = rows.upper_const + (a_b - d_l @ fixed.pos_T)
+        rows.lower_const = rows.lower_const + (a_b - d_l @ fixed.neg_T)  # - c- (D l)
+        rows.upper_const = rows.upper_const + (a_b - d_l @ fixed.pos_T)  # - c+ (D l)
     else:
-        a_b = (r.alpha * nxt_const) @ fixed.pos_T + (r.D * nxt_const) @ fixed.neg_T
-    rows.lower_const = rows.lower_const + (a_b - h)
-    rows.c = (X @ K.reshape(len(K), -1)).reshape(len(X), K.shape[1], K.shape[2])
+        X = np.concatenate([r.alpha, r.D], axis=1)
+        lines = np.concatenate([r.alpha * nxt_const, r.D * (nxt_const - r.l_neg)], axis=1)
+        rows.lower_const = rows.lower_const + lines @ fixed.signs_T
+    rows.c = (X @ flat_K).reshape(len(X), R, -1)
 
 
 def _substitute(rows: _Rows, r: _Relu, nxt: np.ndarray, nxt_const: np.ndarray) -> None:
@@ -199,7 +230,7 @@ def _substitute(rows: _Rows, r: _Relu, nxt: np.ndarray, nxt_const: np.ndarray) -
         return
     c = rows.c
     owned = c.ndim == 3
-    neg = np.minimum(c, 0) if rows.neg is None or owned else rows.neg  # c-
+    neg = _negative_part(c) if rows.neg is None or owned else rows.neg  # c-
     h = matvec(neg, d_l)  # c- (D l) = A^(j) H^(j) of the lower bound
     if rows.upper_const is not None:
         rows.upper_const = rows.upper_const - (matvec(c, d_l) - h)  # c+ (D l) = c (D l) - c- (D l)
@@ -244,14 +275,17 @@ def _substitute_into_narrow(
     neg_right = d_l[:, None, :]
     if r.gap is not None:
         neg_right = np.concatenate([right * r.gap[:, None, :], neg_right], axis=1)
-    neg = rows.neg if c.ndim == 2 and rows.neg is not None else np.minimum(
-        c, 0, out=c if c.ndim == 3 else None)  # c-
+    if c.ndim == 2 and rows.neg is not None:
+        neg = rows.neg
+    else:  # c-, in place where c is ours
+        neg = _negative_part(c, out=c if c.ndim == 3 else None)
     neg_out = _rows_times(neg, neg_right)  # c- [(D - alpha) nxt | (D - alpha) nxt_const | D l]
     h = neg_out[..., -1]  # c- (D l) = A^(j) H^(j) of the lower bound
-    new_c, a_b = out[..., :width], out[..., width]
     if r.gap is not None:
-        new_c = new_c + neg_out[..., :width]
-        a_b = a_b + neg_out[..., width]
+        both = out[..., : width + 1] + neg_out[..., : width + 1]
+        new_c, a_b = both[..., :width], both[..., width]
+    else:
+        new_c, a_b = out[..., :width], out[..., width]
     rows.add(a_b - h, None if rows.upper_const is None else a_b - (out[..., width + 1] - h))
     rows.c = new_c
 
@@ -295,7 +329,8 @@ def _back_substitute(
         # at small batches reading the products costs more than forming A^(j)
         fixed = _fixed_rows(net, k, shared) if j == k - 1 and x.batch >= LARGE_BATCH else None
         if fixed is not None:
-            _substitute_fixed(rows, relu, fixed, nxt_const, x.columns if j == 1 else None)
+            flat_K = fixed.flat(net, ("flat fixed rows", k, shared), x.columns if j == 1 else None)
+            _substitute_fixed(rows, relu, fixed, flat_K, nxt_const)
         else:
             _substitute(rows, relu, nxt, nxt_const)
     # eq. 10: Q_L = -||eps o A^(0)||_q + [A^(0) s_adv + b^(m) + sum_j A^(j)(b^(j) - H^(j))]
