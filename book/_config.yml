@@ -21,6 +21,9 @@ sphinx:
     no_figure_numbers: _ext  # numfig below, kept against sphinx_jupyterbook_latex
     single_scripts: _ext  # sphinx-thebe's inline script once per page (else a SyntaxError)
   config:
+    html_static_path: ["_static"]
+    html_css_files: ["carrl.css"]  # wider article, tables that scroll, figures that zoom
+    html_js_files: ["carrl.js"]  # figures open at full size when clicked
     html_show_copyright: false
     numfig: false  # our figure captions cite the paper's figure numbers; ours would clash
     bibtex_default_style: plain

@@ -22,7 +22,8 @@ from pandas.io.formats.style import Styler
 from carrl.io import atomic_write
 
 __all__ = ["AGENT_COLORS", "KIND_LABELS", "MAGNITUDE_SYMBOL", "METRIC_LABELS", "Panel", "band",
-           "dodges", "perturbation_panels", "require_columns", "save_figure", "table"]
+           "dodges", "interval_table", "perturbation_panels", "require_columns", "save_figure",
+           "table"]
 
 AGENT_COLORS = ("#1f77b4", "#d62728")  # RL agent blue, other agent red
 
@@ -45,26 +46,70 @@ KIND_LABELS = {"fgst": "FGST attack", "pgd": "PGD attack", "uniform": "uniform n
 MAGNITUDE_SYMBOL = {"fgst": "eps_adv", "pgd": "eps_adv", "uniform": "sigma", "none": ""}
 
 
-def table(frame: pd.DataFrame, labels: Mapping[str, str] | None = None, digits: int = 3,
-          index: bool = False) -> Styler:
+def table(frame: pd.DataFrame, labels: Mapping[str, str] | None = None,
+          digits: int | Mapping[str, int] = 3, index: bool = False) -> Styler:
     """A DataFrame as a page shows it: readable column names, rounded floats, no row numbers.
 
     Why one function: every page's tables look alike, and what a reader sees is decided in one
-    place rather than by each notebook's ``round`` and ``set_index``.
+    place rather than by each notebook's ``round`` and ``set_index``. Text is never cut (a
+    Styler shows whole cells), and the book's stylesheet scrolls a wide table inside the page.
 
     :param frame: the table; its columns are renamed by ``labels`` (others are kept as named)
     :param labels: column name -> heading a reader understands, e.g. ``{"ci_lo": "95% CI low"}``
-    :param digits: decimals shown for float columns
+    :param digits: decimals shown for float columns: one number for all, or per column (by the
+        shown heading; columns not named get 3)
     :param index: keep the row index (only where it is a meaningful label, not 0, 1, 2, ...)
     """
     if not isinstance(frame, pd.DataFrame):
         raise TypeError(f"table needs a pandas DataFrame, got {type(frame).__name__}")
-    if digits < 0:
-        raise ValueError(f"digits must be >= 0, got {digits}")
     shown = frame.rename(columns=dict(labels or {}))
-    floats = [c for c in shown.columns if pd.api.types.is_float_dtype(shown[c])]
-    styler = shown.style.format(precision=digits, subset=floats, na_rep="–")
+    per_column = dict(digits) if isinstance(digits, Mapping) else {}
+    unknown = sorted(set(per_column) - {str(c) for c in shown.columns})
+    if unknown:
+        raise ValueError(f"digits names column(s) {unknown} that the table does not have; "
+                         f"it has {[str(c) for c in shown.columns]}")
+    default = 3 if isinstance(digits, Mapping) else digits
+    if any(not isinstance(d, int) or d < 0 for d in (default, *per_column.values())):
+        raise ValueError(f"digits must be integers >= 0, got {digits!r}")
+    styler = shown.style
+    for column in shown.columns:
+        if pd.api.types.is_float_dtype(shown[column]):
+            styler = styler.format(precision=per_column.get(str(column), default),
+                                   subset=[column], na_rep="–")
     return styler if index else styler.hide(axis="index")
+
+
+def interval_table(summary: pd.DataFrame, by: Sequence[str], metrics: Sequence[str],
+                   labels: Mapping[str, tuple[str, float]] | None = None) -> pd.DataFrame:
+    """Each metric of a ``summarize`` table as two readable columns: the mean and its interval.
+
+    Rates become percentages with one decimal (``METRIC_LABELS``), other metrics keep three
+    significant decimals; the interval is text ``[lo, hi]`` in the same unit. Why: the
+    ``<metric>_mean/_lo/_hi`` columns are for code, and three of them per metric do not fit a
+    page.
+
+    :param summary: ``carrl.experiments.stats.summarize`` output.
+    :param by: the columns that name a row (kept first, as they are).
+    :param metrics: the metrics to show, in order.
+    :param labels: ``metric -> (heading, scale)`` for metrics ``METRIC_LABELS`` lacks.
+    """
+    known = {**METRIC_LABELS, **dict(labels or {})}
+    unknown = [m for m in metrics if m not in known]
+    if unknown:
+        raise ValueError(f"no heading for metric(s) {unknown}: pass labels={{name: (heading, "
+                         f"scale)}}")
+    require_columns(summary, [*by, *(f"{m}_{p}" for m in metrics for p in ("mean", "lo", "hi"))],
+                    "the summary")
+    shown = summary[list(by)].copy()
+    for metric in metrics:
+        heading, scale = known[metric]
+        decimals = 1 if scale == 100.0 else 3
+        lo, hi = scale * summary[f"{metric}_lo"], scale * summary[f"{metric}_hi"]
+        shown[heading] = (scale * summary[f"{metric}_mean"]).round(decimals)
+        shown[f"{heading}: 95 % CI"] = [
+            "–" if np.isnan(a) or np.isnan(b) else f"[{a:.{decimals}f}, {b:.{decimals}f}]"
+            for a, b in zip(lo, hi, strict=True)]
+    return shown.reset_index(drop=True)
 
 
 def require_columns(df: pd.DataFrame, columns: Iterable[str], what: str) -> None:
@@ -81,7 +126,7 @@ def require_columns(df: pd.DataFrame, columns: Iterable[str], what: str) -> None
         raise ValueError(f"{what} is empty")
 
 
-def save_figure(fig: Figure, out_dir: str | os.PathLike[str], name: str, dpi: int = 130) -> Path:
+def save_figure(fig: Figure, out_dir: str | os.PathLike[str], name: str, dpi: int = 200) -> Path:
     """Save ``fig`` as ``out_dir/figures/<name>.png`` (atomically) and return the path.
 
     Why: the book embeds the executed notebooks' outputs; the PNG files let a reader take a

@@ -43,6 +43,7 @@ seed: int = 0  # the paper's seed file (0-4) the cases come from; also the sampl
 
 # %%
 # %matplotlib inline
+# %config InlineBackend.figure_formats = ["retina"]
 import math
 from dataclasses import replace
 
@@ -59,7 +60,7 @@ from carrl.certify.network import q_network
 from carrl.domains.collision_avoidance import ACTIONS, OBS_NAMES, SENSED_POSITION, paper_cases
 from carrl.domains.collision_avoidance.figures import draw_trajectory
 from carrl.domains.collision_avoidance.rollouts import rollout
-from carrl.figures import save_figure
+from carrl.figures import save_figure, table
 from carrl.models import load_model
 from carrl.paper.claims import write_record
 from carrl.paper.figures import q_bounds_per_action
@@ -100,8 +101,8 @@ else:  # no close encounter at all (smoke mode): the closest approach
 obs = traj.observed_obs[step, episode].astype(np.float64)
 true_obs = traj.true_obs[step, episode].astype(np.float64)
 radius = SENSED_POSITION.radius(obs[None], eps, math.inf)[0]
-display(pd.DataFrame({"true": true_obs, "observed": obs, "CARRL's radius": radius},
-                     index=OBS_NAMES).round(3))
+display(table(pd.DataFrame({"true": true_obs, "observed": obs, "CARRL's radius": radius},
+                           index=OBS_NAMES), index=True))
 display(Markdown(
     f"Case {episode} of seed file {seed} (against {traj.opponents[episode]}), decision {step}: "
     f"the other agent is sensed {np.hypot(*(obs[4:6] - true_obs[4:6])):.2f} m away from where "
@@ -147,17 +148,17 @@ labels = {"fast-lin": "Fast-Lin (paper)", "crown": "CROWN (ours)", "ibp": "IBP (
 rows = [{"method": "nominal", "action": a, "value": v} for a, v in enumerate(nominal_q)]
 rows += [{"method": labels[m], "action": a, "value": v}
          for m, values in bounds.items() for a, v in enumerate(values)]
-table = pd.DataFrame(rows)
-fig = q_bounds_per_action(table, actions_deg=np.degrees(ACTIONS))
+q_values = pd.DataFrame(rows)
+fig = q_bounds_per_action(q_values, actions_deg=np.degrees(ACTIONS))
 fig.axes[0].set_title(f"Q-values of decision {step} of case {episode}, ε = {eps:g} m")
 save_figure(fig, out_dir, "01_bounds_per_action")
 fig
 
 # %%
-wide = table.pivot(index="action", columns="method", values="value")[
+wide = q_values.pivot(index="action", columns="method", values="value")[
     ["nominal", "exact (MILP)", "Fast-Lin (paper)", "CROWN (ours)", "IBP (ours)"]]
 wide.index = [f"{a} ({d:+.0f} deg)" for a, d in zip(wide.index, np.degrees(ACTIONS), strict=True)]
-display(wide.round(3))
+display(table(wide, index=True))
 
 # %% [markdown]
 # ## Are the bounds sound here?
@@ -187,7 +188,8 @@ sound["exact (MILP)"] = bool(np.all(bounds["exact (MILP)"] <= np.minimum(
     sampled["box"], sampled["sensor-consistent"]) + 1e-4))
 if not all(sound.values()):
     raise AssertionError(f"a bound is not sound on this state: {sound}")
-display(check.round(3))
+display(table(check.set_axis(wide.index), {m: f"{labels[m]} lower bound" for m in bounds},
+             index=True))
 display(Markdown(
     "Every bound is below the exact minimum and the exact minimum below both sampled minima. "
     f"Largest gap between the sampled (box) and the exact minimum: "

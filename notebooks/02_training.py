@@ -30,6 +30,7 @@ models_dir: str = ""  # "": the shipped models; or a run folder written by `carr
 
 # %%
 # %matplotlib inline
+# %config InlineBackend.figure_formats = ["retina"]
 import json
 from pathlib import Path
 

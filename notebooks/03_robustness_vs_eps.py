@@ -45,6 +45,7 @@ n_jobs: int = 2  # joblib workers for the sweeps (1: in this process)
 
 # %%
 # %matplotlib inline
+# %config InlineBackend.figure_formats = ["retina"]
 import math
 
 import numpy as np
@@ -55,8 +56,8 @@ from IPython.display import Markdown, display
 from carrl.domains.collision_avoidance import MIXED_CYCLE
 from carrl.experiments.stats import summarize
 from carrl.experiments.sweep import sweep
-from carrl.figures import save_figure
-from carrl.paper.claims import Estimate, claims_table, write_record
+from carrl.figures import save_figure, table
+from carrl.paper.claims import Estimate, claims_markdown, write_record
 from carrl.paper.figures import robustness_vs_eps
 from carrl.paper.protocol import (
     check_mode,
@@ -138,7 +139,8 @@ numbers_all = key_numbers(summary).assign(episodes="all")
 numbers_nb = key_numbers(summary_nb).assign(episodes="without blocked")
 key_table = pd.concat([numbers_all, numbers_nb]).set_index(
     ["episodes", "perturbation", "magnitude (m)"])
-display(key_table.round({c: 1 if "%" in c else 3 for c in key_table.columns}))
+display(table(key_table, digits={c: 1 if "%" in c else 2 if "ε" in c else 3
+                                 for c in key_table.columns}, index=True))
 
 
 # %% [markdown]
@@ -171,14 +173,10 @@ def reward_drop(frame: pd.DataFrame, eps: float) -> Estimate:
 claims = fig3_claims(df, GRID, reward_drop(df, 0.1))
 unblocked = df[~df["blocked"]]
 claims_nb = fig3_claims(unblocked, GRID, reward_drop(unblocked, 0.1))
-table = claims_table(claims, paper_column)
-table["verdict without blocked"] = [c.verdict for c in claims_nb]
-display(table.style.hide(axis="index"))
-display(Markdown(
-    "Verdicts: " + ", ".join(f"**{(table['verdict'] == v).sum()} {v}**"
-                             for v in ("reproduced", "partly", "not reproduced")) + "."
-    + ("" if mode == "full" else f" ({mode} mode: few episodes per point, so wide intervals; "
-       "the paper's protocol is `mode = \"full\"`.)")))
+display(Markdown(claims_markdown(
+    claims, paper_column, {"verdict without blocked": [c.verdict for c in claims_nb]})
+    + ("" if mode == "full" else f"\n\n({mode} mode: few episodes per point, so wide "
+       "intervals; the paper's protocol is `mode = \"full\"`.)")))
 
 # %% [markdown]
 # ## Our extension: CROWN bounds beside Fast-Lin
@@ -228,8 +226,8 @@ display(Markdown(
        if len(separated) <= by_chance else
        "CROWN changes the collision curves at more points than chance would.")))
 if len(separated):
-    display(crown_table.loc[separated.index].round(
-        {c: 1 for c in crown_table.select_dtypes("number").columns if "%" in c or "pp" in c}))
+    display(table(crown_table.loc[separated.index], digits={
+        c: 1 if "%" in c or "pp" in c else 2 for c in crown_table.select_dtypes("number").columns}))
 
 # %% [markdown]
 # ## Beyond the paper: PGD (Fast-Lin)
@@ -262,7 +260,8 @@ for m in GRID.named_fgst:
                             "reward (ε=0)": nominal["reward_mean"],
                             "reward (best ε)": best["reward_mean"]})
 attacks = pd.DataFrame(attack_rows).set_index(["eps_adv (m)", "attack"])
-display(attacks.round(3))
+display(table(attacks, digits={c: 1 if "%" in c else 2 if "ε" in c else 3
+                               for c in attacks.columns}, index=True))
 
 # %% [markdown]
 # ## Why the gap moves with the position: other sensor models (comparison only)

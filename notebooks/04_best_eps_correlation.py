@@ -45,13 +45,15 @@ n_boot: int = 2000  # bootstrap replicates for the intervals
 
 # %%
 # %matplotlib inline
+# %config InlineBackend.figure_formats = ["retina"]
+import pandas as pd
 import torch
 from IPython.display import Markdown, display
 
 from carrl.experiments.stats import best_eps_bootstrap
 from carrl.experiments.sweep import sweep
-from carrl.figures import save_figure
-from carrl.paper.claims import claims_table, write_record
+from carrl.figures import save_figure, table
+from carrl.paper.claims import claims_markdown, write_record
 from carrl.paper.figures import best_eps_vs_magnitude
 from carrl.paper.protocol import (
     check_mode,
@@ -85,7 +87,11 @@ fig
 # %%
 shown = best.table.merge(best_nb.table[["perturbation", "magnitude", "best_eps"]],
                          on=["perturbation", "magnitude"], suffixes=("", " without blocked"))
-display(shown.set_index(["perturbation", "magnitude"]).round(3))
+BEST_LABELS = {"magnitude": "magnitude (m)", "best_eps": "best ε (m)",
+               "best_eps_lo": "best ε, 95 % CI low (m)", "best_eps_hi": "best ε, 95 % CI high (m)",
+               "best_reward": "reward at best ε", "n": "episodes per point",
+               "best_eps without blocked": "best ε without blocked (m)"}
+display(table(shown, BEST_LABELS, digits={"magnitude (m)": 2, "best ε (m)": 3}))
 
 
 # %% [markdown]
@@ -94,15 +100,19 @@ display(shown.set_index(["perturbation", "magnitude"]).round(3))
 # %%
 claims, r_nonzero = fig4_claims(df, n_boot=n_boot, seed=0)
 claims_nb, _ = fig4_claims(df[~df["blocked"]], n_boot=n_boot, seed=0)
-table = claims_table(claims, paper_column)
-table["ours without blocked"] = [c.ours for c in claims_nb]
-table["verdict without blocked"] = [c.verdict for c in claims_nb]
-display(table.style.hide(axis="index"))
+display(Markdown(claims_markdown(claims, paper_column, {
+    "ours without blocked": [c.ours for c in claims_nb],
+    "verdict without blocked": [c.verdict for c in claims_nb]})))
 display(Markdown("Pearson's r on every magnitude (magnitude 0 included, as a line through it "
                  "would be drawn) and on the non-zero magnitudes only (what the claims judge):"))
-display(best.r.assign(magnitudes="all").set_index(["perturbation", "magnitudes"]).round(3))
-display(r_nonzero.assign(magnitudes="non-zero").set_index(["perturbation", "magnitudes"])
-        .round(3))
+correlations = pd.concat([best.r.assign(fitted="every magnitude"),
+                          r_nonzero.assign(fitted="non-zero magnitudes")])
+display(table(correlations[["perturbation", "fitted", "magnitudes", "r", "r_lo", "r_hi",
+                            "slope", "intercept"]],
+              {"fitted": "magnitudes fitted", "magnitudes": "number of magnitudes",
+               "r": "Pearson's r", "r_lo": "r, 95 % CI low", "r_hi": "r, 95 % CI high",
+               "slope": "slope (best ε per m of magnitude)", "intercept": "intercept (m)"},
+              digits=2))
 display(Markdown(
     f"{len(GRID.seeds)} x {GRID.episodes} episodes per point ({mode} mode"
     + ("; the paper's protocol)." if mode == "full" else

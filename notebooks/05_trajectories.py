@@ -45,6 +45,7 @@ seed: int = 0  # noise stream of the canonical swap (episode key (seed, 0))
 
 # %%
 # %matplotlib inline
+# %config InlineBackend.figure_formats = ["retina"]
 from dataclasses import replace
 from pathlib import Path
 
@@ -56,11 +57,12 @@ from IPython.display import Markdown, display
 from matplotlib.figure import Figure
 
 from carrl.domains.collision_avoidance import DT, SENSED_POSITION
+from carrl.domains.collision_avoidance.batched import OUTCOMES
 from carrl.domains.collision_avoidance.figures import trajectories
 from carrl.domains.collision_avoidance.recording import record_rollout
 from carrl.domains.collision_avoidance.rollouts import rollout
 from carrl.experiments.stats import summarize
-from carrl.figures import save_figure
+from carrl.figures import interval_table, save_figure, table
 from carrl.models import load_model
 from carrl.paper.claims import (
     Claim,
@@ -88,9 +90,9 @@ paper_column = paper_label({"model": model_name, "sigma_fig5": sigma, "eps_fig5"
 
 
 canonical = SWAPS.canonical(radius)
-display(pd.DataFrame(canonical, index=["RL agent", "other agent"],
-                     columns=["start x (m)", "start y (m)", "goal x (m)", "goal y (m)",
-                              "speed (m/s)", "radius (m)"]).round(2))
+display(table(pd.DataFrame(canonical, index=["RL agent", "other agent"],
+                           columns=["start x (m)", "start y (m)", "goal x (m)", "goal y (m)",
+                                    "speed (m/s)", "radius (m)"]), digits=2, index=True))
 
 # %% [markdown]
 # ## Fig. 5: DQN vs CARRL under noise, on the canonical swap
@@ -120,7 +122,7 @@ canonical5 = pd.DataFrame({
                                 carrl5_runs.closest_gap()[0]],
     "steps": [int(clean5.steps[0]), int(dqn5.steps[0]), int(carrl5_runs.steps[0])],
 }, index=["DQN, no noise", f"DQN, noise ±{sigma:g} m", f"CARRL ε = {eps_fig5:g} m, same noise"])
-display(canonical5.round(3))
+display(table(canonical5, index=True))
 picture = bool(dqn5.collided[0] and carrl5_runs.reached_goal[0])
 display(Markdown(
     "On the canonical swap the paper's picture (DQN collides, CARRL reaches the goal) "
@@ -142,14 +144,15 @@ dqn_f = rollout(model, cases5, "noncoop", noise, keys=keys5)
 carrl_f = rollout(carrl5, cases5, "noncoop", noise, keys=keys5)
 joint = pd.crosstab(pd.Series(dqn_f.outcomes, name="DQN"),
                     pd.Series(carrl_f.outcomes, name=f"CARRL ε = {eps_fig5:g}"))
-display(joint)
+joint = joint.reindex(index=OUTCOMES, columns=OUTCOMES, fill_value=0)  # every outcome, even if 0
+display(table(joint, index=True))
 rates5 = summarize(pd.DataFrame({
     "policy": ["DQN"] * len(cases5) + [f"CARRL ε = {eps_fig5:g}"] * len(cases5),
     "collided": np.concatenate([dqn_f.collided, carrl_f.collided]),
     "reached_goal": np.concatenate([dqn_f.reached_goal, carrl_f.reached_goal]),
     "timed_out": np.concatenate([dqn_f.timed_out, carrl_f.timed_out]),
 }), by=("policy",), metrics=("collided", "reached_goal", "timed_out"))
-display(rates5.set_index("policy").round(3))
+display(table(interval_table(rates5, ["policy"], ["collided", "reached_goal", "timed_out"])))
 holds = int((dqn_f.collided & carrl_f.reached_goal).sum())
 reverse = int((carrl_f.collided & dqn_f.reached_goal).sum())
 display(Markdown(
@@ -187,7 +190,8 @@ canonical6 = pd.DataFrame({
     "steps": runs6.steps,
     "time to goal (s)": np.where(runs6.reached_goal, runs6.steps * DT, np.nan),
 }).set_index("ε (m)")
-display(canonical6.round(3).fillna({"time to goal (s)": "never"}))
+display(table(canonical6, index=True))
+display(Markdown("– in *time to goal*: the agent never reaches its goal."))
 
 # %% [markdown]
 # ## Fig. 6 over the family of swaps
@@ -225,8 +229,11 @@ save_figure(fig, out_dir, "05_fig6_family")
 fig
 
 # %%
-display(summary6.drop(columns=["perturbation", "magnitude"]).set_index("eps").round(3)
-        .fillna({"time_to_goal_mean": "never"}))
+shown6 = interval_table(summary6.rename(columns={"eps": "ε (m)"}), ["ε (m)"],
+                        ["closest_gap", "reached_goal", "collided"],
+                        {"closest_gap": ("closest surface gap (m)", 1.0)})
+shown6["mean time to goal, when reached (s)"] = summary6["time_to_goal_mean"].to_numpy()
+display(table(shown6, digits={"ε (m)": 2, "mean time to goal, when reached (s)": 1}))
 
 
 # %% [markdown]

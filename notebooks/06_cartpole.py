@@ -41,6 +41,7 @@ n_jobs: int = 1  # joblib workers of the live reruns (1: in this process)
 
 # %%
 # %matplotlib inline
+# %config InlineBackend.figure_formats = ["retina"]
 import math
 
 import numpy as np
@@ -49,13 +50,13 @@ import torch
 from IPython.display import Markdown, display
 
 from carrl.experiments.cache import weights_digest
-from carrl.figures import save_figure
+from carrl.figures import save_figure, table
 from carrl.models import load_model, shipped
 from carrl.paper.claims import (
     Claim,
     Estimate,
     at_least,
-    claims_table,
+    claims_markdown,
     higher_than,
     holds_typically,
     lower_than,
@@ -120,7 +121,12 @@ LIVE = {  # (evaluation seeds, episodes per seed) of the shipped network, then o
 checks = [replay(results, [SHIPPED], *LIVE[0], n_jobs=n_jobs, diagnosis=mode == "full"),
           replay(results, others[: 1 if mode == "smoke" else 2], *LIVE[1], n_jobs=n_jobs)]
 verification = pd.concat(checks, ignore_index=True)
-display(verification)
+display(table(verification, {
+    "seed": "network (seed)", "episodes": "episodes rerun", "eval_seeds": "evaluation seeds",
+    "episodes_per_seed": "episodes per seed", "values": "values compared",
+    "max_rel_diff": "largest relative difference", "near_ties": "near-tie decisions",
+    "tie_divergent": "tie-divergent episodes", "differ": "mismatches",
+    "diagnosis": "diagnosis recomputed"}).format("{:.1e}", subset=["largest relative difference"]))
 display(Markdown(
     f"All {rows_checked} rows of the table ({table_check.values:,} values) recomputed from the "
     f"shipped episodes, and {int(verification['episodes'].sum())} episodes rerun live: rewards "
@@ -147,11 +153,11 @@ scalar = per_network(eligible, "scalar", PAPER_EPS)
 scaled = per_network(eligible, "scaled", PAPER_EPS)
 long = recovery_table(eligible)
 long_all = recovery_table(results.table)
-table = results.table.set_index(["seed", "perturbation", "eps_kind", "eps"]).sort_index()
+by_point = results.table.set_index(["seed", "perturbation", "eps_kind", "eps"]).sort_index()
 
 
 def point(seed: int, perturbation: str, eps: float, kind: str = "scalar") -> Estimate:
-    row = table.loc[(seed, perturbation, kind, eps)]
+    row = by_point.loc[(seed, perturbation, kind, eps)]
     return Estimate(row["reward_mean"], row["reward_lo"], row["reward_hi"])
 
 
@@ -169,7 +175,7 @@ three = pd.DataFrame({
     f"all {len(scalar_all)} networks, median [quartiles]": [spread(scalar_all[k]) for k in mine],
 }, index=["DQN, no noise", f"DQN, uniform noise σ = {protocol.sigma:g}",
           f"CARRL ε = {PAPER_EPS:g}, same noise"])
-display(three)
+display(table(three, index=True))
 
 # %%
 fig = distribution_strip(scalar, SHIPPED, PAPER)
@@ -202,9 +208,19 @@ shown = scalar[["seed", "nominal", "noisy", "best_eps", "best_carrl", "carrl_pap
                 "recovery_paper"]].merge(
     scaled[["seed", "carrl_paper", "recovery_paper"]], on="seed",
     suffixes=("", " (per-dim.)"))
-display(shown.set_index("seed").round(3))
-display(medians.pivot(index="eps", columns="eps_kind", values="median").round(3)
-        .rename(columns=lambda k: f"median recovery, {k} ε"))
+NETWORK_LABELS = {"nominal": "DQN, no noise", "noisy": "DQN, noise", "best_eps": "best ε",
+                  "best_carrl": "CARRL at best ε", "carrl_paper": f"CARRL ε = {PAPER_EPS:g}",
+                  "recovery_paper": f"recovery at ε = {PAPER_EPS:g}",
+                  "carrl_paper (per-dim.)": f"CARRL per-dim. ε = {PAPER_EPS:g}",
+                  "recovery_paper (per-dim.)": f"recovery, per-dim. ε = {PAPER_EPS:g}"}
+display(Markdown("Rewards are steps balanced per episode (mean over the episodes):"))
+display(table(shown.set_index("seed").rename_axis("network (seed)"), NETWORK_LABELS,
+              digits={"best ε": 2, **{v: 1 for k, v in NETWORK_LABELS.items()
+                                       if "recovery" not in k and k != "best_eps"}},
+              index=True))
+display(table(medians.pivot(index="eps", columns="eps_kind", values="median")
+              .rename(columns=lambda k: f"median recovery, {k} ε").rename_axis("ε"),
+              index=True))
 f = frac["scalar"]
 display(Markdown(
     f"**CARRL at ε = {PAPER_EPS:g} recovers at least half of the noise loss for {f['k']} of "
@@ -227,8 +243,8 @@ fig = scalar_vs_scaled(long, EVAL_EPS)
 save_figure(fig, out_dir, "06_cartpole_scalar_vs_scaled")
 scale_columns = [c for c in eligible.columns if c.startswith("eps_scale_")]
 scales = eligible.groupby("seed")[scale_columns].first()
-display(scales.describe().loc[["mean", "min", "max"]].round(3)
-        .rename(columns=lambda c: c.removeprefix("eps_scale_")))
+display(table(scales.describe().loc[["mean", "min", "max"]]
+              .rename(columns=lambda c: f"scale of {c.removeprefix('eps_scale_')}"), index=True))
 pair = long[long["eps"] == PAPER_EPS].pivot(index="seed", columns="eps_kind", values="recovery")
 difference = (pair["scaled"] - pair["scalar"]).dropna()
 rng = np.random.default_rng(0)
@@ -268,7 +284,9 @@ correlations = pd.DataFrame([
     {"eps": kind, **recovery_correlation(per_network(eligible, kind, PAPER_EPS), x)}
     for kind in ("scalar", "scaled") for x in columns])
 correlations[["ci_lo", "ci_hi"]] = pd.DataFrame(correlations.pop("ci").tolist())
-display(correlations.drop(columns=["y", "confidence"]).round(3))
+display(table(correlations.drop(columns=["y", "confidence"]), {
+    "eps": "ε", "x": "compared with recovery", "n": "networks", "rho": "Spearman's ρ",
+    "p": "p-value", "ci_lo": "ρ, 95 % CI low", "ci_hi": "ρ, 95 % CI high"}, digits=2))
 strongest = correlations.loc[correlations["rho"].abs().idxmax()]
 display(Markdown(
     f"The strongest rank correlation is with `{strongest['x']}` ({strongest['eps']} ε): ρ = "
@@ -321,7 +339,7 @@ claims = [
                  "recovery at ε = 0.05 against the asymmetry on noisy observations, eligible "
                  "networks"),
 ]
-display(claims_table(claims, paper_column).style.hide(axis="index"))
+display(Markdown(claims_markdown(claims, paper_column)))
 at_paper = long[(long["eps_kind"] == "scalar") & (long["eps"] == PAPER_EPS)]
 gain = at_paper["carrl"] - at_paper["noisy"]
 above = at_paper[at_paper["carrl_lo"] > at_paper["noisy"]]  # interval above the DQN's mean

@@ -38,6 +38,7 @@ eps: float = 0.1  # m, CARRL's radius on the other agent's sensed position
 
 # %%
 # %matplotlib inline
+# %config InlineBackend.figure_formats = ["retina"]
 import math
 import platform
 import time
@@ -55,9 +56,9 @@ from carrl.domains.collision_avoidance import (
     BatchedCollisionAvoidance,
     paper_cases,
 )
-from carrl.figures import save_figure
+from carrl.figures import save_figure, table
 from carrl.models import load_model
-from carrl.paper.claims import Claim, Estimate, at_most, claims_table, write_record
+from carrl.paper.claims import Claim, Estimate, at_most, claims_markdown, write_record
 from carrl.paper.figures import runtime_bars
 from carrl.paper.protocol import check_mode
 from carrl.policy import CARRLPolicy
@@ -126,13 +127,15 @@ fig
 
 # %%
 order = list(dict.fromkeys(timings["what"]))
-table = timings.pivot(index="what", columns="batch", values="ms").loc[order]
-nominal = table.loc["nominal forward"]
-table.columns = [f"batch {b}: ms per call" for b in table.columns]
-table["batch 1: x nominal"] = table.iloc[:, 0] / nominal[1]
-table["batch 1024: x nominal"] = table.iloc[:, 1] / nominal[1024]
-table["batch 1024: us per observation"] = 1e3 * table.iloc[:, 1] / 1024
-display(table.round(3))
+timing_table = timings.pivot(index="what", columns="batch", values="ms").loc[order]
+nominal = timing_table.loc["nominal forward"]
+timing_table.columns = [f"batch {b}: ms per call" for b in timing_table.columns]
+timing_table["batch 1: x nominal"] = timing_table.iloc[:, 0] / nominal[1]
+timing_table["batch 1024: x nominal"] = timing_table.iloc[:, 1] / nominal[1024]
+timing_table["batch 1024: us per observation"] = 1e3 * timing_table.iloc[:, 1] / 1024
+display(table(timing_table.rename_axis("computation"),
+              digits={c: 1 if "x nominal" in c else 3 for c in timing_table.columns},
+              index=True))
 
 # %% [markdown]
 # ## Compared with the paper
@@ -156,7 +159,7 @@ comparison = pd.DataFrame(
      "ours: x nominal": [1.0, pass_ratio, decision_ratio]},
     index=["nominal forward pass", "forward pass with certified bounds (Fast-Lin)",
            "one CARRL decision"])
-display(comparison.round(3))
+display(table(comparison, digits=1, index=True))
 claims = [
     Claim.judged("Sec. 5.1 runtime", "One forward pass with certified bounds took ~2ms, which "
                  "compares to a forward pass of our nominal DQN of ~1ms",
@@ -171,7 +174,7 @@ claims = [
                  at_most(Estimate.exact(1.0 / queries_ratio), 0.2, 1.0),
                  "time of one pass over all actions / time of 11 queries, batch 1"),
 ]
-display(claims_table(claims))
+display(Markdown(claims_markdown(claims)))
 display(Markdown(
     f"Measured in this run on {platform.processor() or platform.machine()}, one torch thread, "
     f"{mode} mode ({repeats[1]} repetitions at batch 1). Bounding all 11 actions in one pass "

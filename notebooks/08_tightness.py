@@ -35,6 +35,7 @@ seed: int = 0  # the paper's seed file (0-4) of the episodes the states come fro
 
 # %%
 # %matplotlib inline
+# %config InlineBackend.figure_formats = ["retina"]
 import math
 import time
 
@@ -49,9 +50,9 @@ from carrl.certify.exact import exact_q_bounds
 from carrl.certify.network import q_network
 from carrl.domains.collision_avoidance import SENSED_POSITION, paper_cases
 from carrl.domains.collision_avoidance.rollouts import rollout
-from carrl.figures import save_figure
+from carrl.figures import save_figure, table
 from carrl.models import load_model
-from carrl.paper.claims import Claim, Estimate, at_most, claims_table, write_record
+from carrl.paper.claims import Claim, Estimate, at_most, claims_markdown, write_record
 from carrl.paper.figures import bound_tightness
 from carrl.paper.protocol import check_mode
 
@@ -117,8 +118,12 @@ summary = gaps.dropna().groupby(["side", "method", "eps"]).agg(
     median_relative_gap=("relative_gap", "median"),
     within_10pct=("relative_gap", lambda x: float(np.mean(x <= 0.1))),
     mean_gap=("gap", "mean")).reset_index()
-display(summary.pivot_table(index=["side", "eps"], columns="method",
-                            values=["median_relative_gap", "within_10pct"]).round(3))
+shown = summary.assign(**{"median relative gap (%)": 100 * summary["median_relative_gap"],
+                          "within 10 % of exact (% of cases)": 100 * summary["within_10pct"]})
+display(table(shown.rename(columns={"side": "bound", "eps": "ε (m)"}).pivot_table(
+    index=["bound", "ε (m)"], columns="method",
+    values=["median relative gap (%)", "within 10 % of exact (% of cases)"]), digits=1,
+    index=True))
 
 # %% [markdown]
 # ## The paper's figure for Fast-Lin, and what it costs
@@ -142,11 +147,11 @@ claims = [Claim.judged(
     "Sec. 1 (Fast-Lin)", "its bound has been shown to be within 10% error of the true bound",
     f"median {100 * median.mean:.1f} % [{100 * median.lo:.1f}, {100 * median.hi:.1f}]",
     at_most(median, 0.10, 0.35), "Fast-Lin's median relative gap of the lower bound")]
-display(claims_table(claims))
+display(Markdown(claims_markdown(claims)))
 n_bounds = len(states) * len(eps_values)
 cost = pd.Series({("exact (MILP)" if k.startswith("exact") else METHODS[k]): 1e3 * v / n_bounds
                   for k, v in timing.items()}, name="ms per state (all 11 actions)")
-display(cost.to_frame().round(3))
+display(table(cost.to_frame().rename_axis("method"), index=True))
 display(Markdown(
     f"CROWN's lower bound is tighter than Fast-Lin's in **{tighter}** of {len(crown)} cases and "
     f"looser in **{looser}** (ours). The exact program costs "

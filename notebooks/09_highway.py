@@ -42,6 +42,7 @@ noise_sigma: float = 4.0  # uniform noise (m, iso) of the trajectory picture and
 
 # %%
 # %matplotlib inline
+# %config InlineBackend.figure_formats = ["retina"]
 from pathlib import Path
 
 import numpy as np
@@ -55,7 +56,7 @@ from carrl.domains.highway.recording import record_highway
 from carrl.domains.highway.rollouts import highway_rollout
 from carrl.experiments.results import RESULTS, load_results, regenerate_command, verify_results
 from carrl.experiments.stats import summarize
-from carrl.figures import save_figure
+from carrl.figures import save_figure, table
 from carrl.models import load_model
 from carrl.paper.claims import write_record
 from carrl.policy import CARRLPolicy
@@ -117,16 +118,17 @@ def pct(row: pd.Series, m: str = "collided") -> str:
     return f"{100 * row[f'{m}_mean']:.1f} [{100 * row[f'{m}_lo']:.1f}, {100 * row[f'{m}_hi']:.1f}]"
 
 
-table, record_points = [], []
+point_rows, record_points = [], []
 for (kind, magnitude), point in iso.groupby(["perturbation", "magnitude"], sort=False):
     dqn = point[point["eps"] == 0].iloc[0]
     best = point[point["eps"] > 0].sort_values(["collided_mean", "eps"]).iloc[0]
     lower = bool(best["collided_hi"] < dqn["collided_lo"])
-    table.append({
-        "perturbation": kind, "magnitude (m)": magnitude, "DQN crash %": pct(dqn),
-        "best eps (m)": best["eps"], "CARRL crash %": pct(best), "lower": "yes" if lower else "no",
-        "DQN speed": round(dqn["speed_mean"], 1), "CARRL speed": round(best["speed_mean"], 1),
-        "DQN reward": round(dqn["reward_mean"], 1), "CARRL reward": round(best["reward_mean"], 1),
+    point_rows.append({
+        "perturbation": kind, "magnitude (m)": magnitude, "DQN crashes % [95 % CI]": pct(dqn),
+        "best ε (m)": best["eps"], "CARRL crashes % [95 % CI]": pct(best),
+        "CARRL lower (intervals apart)": "yes" if lower else "no",
+        "DQN speed (m/s)": dqn["speed_mean"], "CARRL speed (m/s)": best["speed_mean"],
+        "DQN reward": dqn["reward_mean"], "CARRL reward": best["reward_mean"],
     })
     record_points.append({
         "perturbation": kind, "magnitude": float(magnitude),
@@ -137,7 +139,9 @@ for (kind, magnitude), point in iso.groupby(["perturbation", "magnitude"], sort=
         "carrl_lower": lower, "dqn_speed": float(dqn["speed_mean"]),
         "carrl_speed": float(best["speed_mean"]),
     })
-display(pd.DataFrame(table).set_index(["perturbation", "magnitude (m)"]))
+display(table(pd.DataFrame(point_rows).set_index(["perturbation", "magnitude (m)"]),
+              digits={"best ε (m)": 2, "DQN speed (m/s)": 1, "CARRL speed (m/s)": 1,
+                      "DQN reward": 1, "CARRL reward": 1}, index=True))
 
 # %% [markdown]
 # ## Scalar vs per-component ε (aniso)
@@ -154,13 +158,13 @@ aniso = summary[summary["sweep"].isin(list(ANISO))].copy()
 aniso["policy"] = aniso["sweep"].map(ANISO)
 aniso_table = pd.DataFrame({
     "perturbation": aniso["perturbation"], "policy": aniso["policy"],
-    "crash %": [pct(r) for _, r in aniso.iterrows()],
-    "speed (m/s)": [f"{r['speed_mean']:.1f} [{r['speed_lo']:.1f}, {r['speed_hi']:.1f}]"
+    "crashes % [95 % CI]": [pct(r) for _, r in aniso.iterrows()],
+    "speed (m/s) [95 % CI]": [f"{r['speed_mean']:.1f} [{r['speed_lo']:.1f}, {r['speed_hi']:.1f}]"
                     for _, r in aniso.iterrows()],
     "reward": aniso["reward_mean"].round(1),
     "certified %": (100 * aniso["certified_rate_mean"]).round(1),
 }).sort_values(["perturbation", "policy"])
-display(aniso_table.set_index(["perturbation", "policy"]))
+display(table(aniso_table.set_index(["perturbation", "policy"]), digits=1, index=True))
 aniso_at = aniso.set_index(["perturbation", "sweep"])
 aniso_record = {f"{k}|{s}": {"crash_rate": float(r["collided_mean"]),
                              "crash_ci95": [float(r["collided_lo"]), float(r["collided_hi"])],
@@ -211,7 +215,7 @@ for episode, eps in ((dqn_ep, 0.0), (carrl_ep, eps_pic)):  # the replay is the s
         raise RuntimeError(f"the replayed episode {key} (eps={eps}) differs from the shipped "
                            f"row; regenerate with `{regenerate_command('highway')}`")
 labels = ["DQN (eps = 0)", f"CARRL eps = {eps_pic:g} m"]
-fig = highway_trajectories([dqn_ep, carrl_ep], labels, n_times=4 if mode == "smoke" else 5)
+fig = highway_trajectories([dqn_ep, carrl_ep], labels, n_times=4 if mode == "smoke" else 6)
 save_figure(fig, out_dir, "09_highway_trajectories")
 display(Markdown(f"Episode {key[1]} of seed {key[0]}: the DQN {dqn_ep.outcome} after "
                  f"{dqn_ep.steps} s, CARRL {carrl_ep.outcome} after {carrl_ep.steps} s."))

@@ -115,3 +115,33 @@ def test_table_renames_rounds_and_hides_row_numbers():
         figures.table(frame.to_dict())
     with pytest.raises(ValueError, match="digits"):
         figures.table(frame, digits=-1)
+
+
+def test_table_digits_per_column():
+    frame = pd.DataFrame({"eps": [0.05, 0.1], "collisions %": [12.3456, 7.0], "r": [0.98765, 1.0]})
+    html = figures.table(frame, digits={"eps": 2, "collisions %": 1}).to_html()
+    assert "0.05" in html and "12.3<" in html and "12.35" not in html
+    assert "0.988" in html  # columns not named keep 3 decimals
+    with pytest.raises(ValueError, match="does not have"):
+        figures.table(frame, digits={"epsilon": 2})
+    with pytest.raises(ValueError, match="digits"):
+        figures.table(frame, digits={"eps": -1})
+
+
+def test_interval_table_shows_rates_in_percent_with_their_interval():
+    summary = pd.DataFrame({"policy": ["DQN", "CARRL"], "collided_mean": [0.5, 0.125],
+                            "collided_lo": [0.25, 0.0], "collided_hi": [0.75, np.nan],
+                            "closest_gap_mean": [0.1234, 0.5], "closest_gap_lo": [0.1, 0.4],
+                            "closest_gap_hi": [0.2, 0.6]})
+    shown = figures.interval_table(summary, ["policy"], ["collided", "closest_gap"],
+                                   {"closest_gap": ("closest gap (m)", 1.0)})
+    assert list(shown.columns) == ["policy", "collisions (% of episodes)",
+                                   "collisions (% of episodes): 95 % CI", "closest gap (m)",
+                                   "closest gap (m): 95 % CI"]
+    assert list(shown["collisions (% of episodes)"]) == [50.0, 12.5]
+    assert list(shown["collisions (% of episodes): 95 % CI"]) == ["[25.0, 75.0]", "–"]
+    assert shown["closest gap (m): 95 % CI"][0] == "[0.100, 0.200]"
+    with pytest.raises(ValueError, match="no heading"):
+        figures.interval_table(summary, ["policy"], ["closest_gap"])
+    with pytest.raises(ValueError, match="lacks column"):
+        figures.interval_table(summary, ["policy"], ["reward"])

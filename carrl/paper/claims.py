@@ -9,7 +9,8 @@ changed result changes the verdict.
   ``higher_than``, ``at_most``, ``at_least``, ``largest``, ``correlated``, ``uncorrelated``,
   ``both_hold``, ``increasing``, ``holds_typically`` (an effect over many trained networks),
   ``rank_correlated`` (Spearman's rho of a stated sign).
-- ``Claim``: one row of a page's claims table; ``claims_table`` builds the table.
+- ``Claim``: one row of a page's claims table; ``claims_table`` builds the table,
+  ``claims_markdown`` the page's view of it (verdict counts first, each quote once).
 - ``write_record``: a notebook's key numbers and claims as a small JSON file next to its figures,
   for the tests and for readers who want the numbers without the page.
 """
@@ -40,6 +41,7 @@ __all__ = [
     "at_least",
     "at_most",
     "both_hold",
+    "claims_markdown",
     "claims_table",
     "correlated",
     "higher_than",
@@ -49,6 +51,7 @@ __all__ = [
     "lower_than",
     "rank_correlated",
     "uncorrelated",
+    "verdict_counts",
     "write_record",
 ]
 
@@ -386,6 +389,67 @@ def claims_table(claims: Sequence[Claim], paper_column: str = "paper") -> pd.Dat
     frame = pd.DataFrame([asdict(c) for c in rows])
     return frame.rename(columns={"paper": paper_column})[
         ["figure", paper_column, "ours", "rule", "verdict"]]
+
+
+def verdict_counts(verdicts: Sequence[str]) -> str:
+    """``"**3 reproduced**, **1 partly**, **0 not reproduced**"`` (Markdown), every verdict named.
+
+    :param verdicts: the verdicts (each one of ``VERDICTS``).
+    """
+    unknown = sorted(set(verdicts) - set(VERDICTS))
+    if unknown:
+        raise ValueError(f"unknown verdict(s) {unknown}; expected one of {VERDICTS}")
+    return ", ".join(f"**{list(verdicts).count(v)} {v}**" for v in VERDICTS)
+
+
+def _cell(text: str) -> str:
+    """``text`` as one Markdown table cell: no line breaks, ``|`` escaped."""
+    return " ".join(str(text).split()).replace("|", "\\|")
+
+
+def claims_markdown(claims: Sequence[Claim], paper_column: str = "paper",
+                    extra: Mapping[str, Sequence[str]] | None = None) -> str:
+    """The page's claims for reading: the verdict counts first, then each quote once.
+
+    Consecutive claims that quote the same words of the paper form one block: the quote, the
+    rule (once where the block's rows share it), then a table of figure, ours and verdict. Why:
+    a table repeating the same quote and rule on every row hides the numbers and the verdicts.
+
+    :param claims: the claims, in order.
+    :param paper_column: what the quote is (``carrl.paper.protocol.paper_label``).
+    :param extra: more verdict columns by heading, one entry per claim (e.g. the verdicts
+        without the blocked episodes).
+    """
+    table = claims_table(claims, paper_column)  # checks the claims
+    extra = dict(extra or {})
+    for heading, values in extra.items():
+        if len(values) != len(table):
+            raise ValueError(f"extra column {heading!r} has {len(values)} entries for "
+                             f"{len(table)} claims")
+    lines = [f"**Verdicts**: {verdict_counts(list(table['verdict']))}."]
+    if extra:
+        for heading, values in extra.items():
+            lines.append(f"{heading}: {verdict_counts(list(values))}.")
+    rows = list(claims)
+    start = 0
+    while start < len(rows):
+        stop = start + 1
+        while stop < len(rows) and rows[stop].paper == rows[start].paper:
+            stop += 1
+        block = rows[start:stop]
+        shared_rule = len({c.rule for c in block}) == 1
+        lines += ["", f"> {_cell(block[0].paper)}", ">", f"> — {paper_column}"]
+        if shared_rule:
+            lines += ["", f"*Rule*: {_cell(block[0].rule)}"]
+        headings = ["figure", "ours", *([] if shared_rule else ["rule"]), "verdict", *extra]
+        lines += ["", "| " + " | ".join(headings) + " |",
+                  "|" + "---|" * len(headings)]
+        for i, claim in enumerate(block, start=start):
+            cells = [claim.figure, claim.ours, *([] if shared_rule else [claim.rule]),
+                     f"**{claim.verdict}**", *(values[i] for values in extra.values())]
+            lines.append("| " + " | ".join(_cell(c) for c in cells) + " |")
+        start = stop
+    return "\n".join(lines)
 
 
 def _plain(value: Any, where: str) -> Any:

@@ -323,7 +323,13 @@ def test_rollout_recording_and_figures(model, tmp_path: Path) -> None:
         record_highway(tmp_path / "bad.rrd", [dqn], ["a", "b"])
     with pytest.raises(ValueError, match="identifiers"):
         record_highway(tmp_path / "bad.rrd", [dqn, carrl], ["a", "a"])
-    assert highway_trajectories([dqn, carrl], ["DQN", "CARRL"]).axes
+    fig = highway_trajectories([dqn, carrl], ["DQN", "CARRL"], times=[0, 1, 2])
+    # 3 snapshots in 2 columns: 2 rows per episode, the last panel of each block left empty
+    visible = [ax.get_visible() for ax in fig.axes]
+    assert len(visible) == 8 and visible == [True, True, True, False] * 2
+    assert fig.get_size_inches()[0] <= 9.5  # fits a page's column at a readable size
+    with pytest.raises(ValueError, match="columns"):
+        highway_trajectories([dqn], ["DQN"], columns=0)
     with pytest.raises(ValueError, match="SENSED_POSITIONS"):
         highway_rollout(CARRLPolicy(model, 0.1), [(0, 0)], config=SHORT)
 

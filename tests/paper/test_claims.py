@@ -20,6 +20,7 @@ from carrl.paper.claims import (
     at_least,
     at_most,
     both_hold,
+    claims_markdown,
     claims_table,
     correlated,
     higher_than,
@@ -29,6 +30,7 @@ from carrl.paper.claims import (
     lower_than,
     rank_correlated,
     uncorrelated,
+    verdict_counts,
     write_record,
 )
 
@@ -239,6 +241,31 @@ def test_claim_and_table() -> None:
         claims_table([])
     with pytest.raises(TypeError, match="Judgement"):
         Claim.judged("Fig. 1", "x", "y", "reproduced", "z")
+
+
+def test_claims_markdown_quotes_once_and_counts_first() -> None:
+    quote = "CARRL reduces collisions"
+    block = [Claim("Fig. 3a", quote, f"{x} % vs 8 %", "collisions: below eps 0", verdict)
+             for x, verdict in ((5, "reproduced"), (7, "partly"), (9, "partly"))]
+    other = Claim("Fig. 3b", "reward | rises", "0.8", "reward: above", "not reproduced")
+    text = claims_markdown([*block, other], "paper (5 x 100)",
+                           {"without blocked": ["partly"] * 4})
+    lines = text.splitlines()
+    assert lines[0] == ("**Verdicts**: **1 reproduced**, **2 partly**, "
+                        "**1 not reproduced**.")
+    assert lines[1] == ("without blocked: **0 reproduced**, **4 partly**, "
+                        "**0 not reproduced**.")
+    assert text.count(quote) == 1 and text.count("collisions: below eps 0") == 1
+    assert "reward \\| rises" in text  # a | inside a cell would split it
+    rows = [line for line in lines if line.startswith("| Fig.")]
+    assert len(rows) == 4 and all(row.count(" | ") == 3 for row in rows)
+    mixed = [Claim("Fig. 4", quote, "r", rule, "partly") for rule in ("rule a", "rule b")]
+    mixed_text = claims_markdown(mixed)
+    assert "| figure | ours | rule | verdict |" in mixed_text and "*Rule*" not in mixed_text
+    with pytest.raises(ValueError, match="2 entries for 4 claims"):
+        claims_markdown([*block, other], extra={"x": ["partly", "partly"]})
+    with pytest.raises(ValueError, match="unknown verdict"):
+        verdict_counts(["reproduced", "yes"])
 
 
 def test_write_record_is_plain_json(tmp_path: Path) -> None:

@@ -65,6 +65,10 @@ class Trajectory:
     observed: np.ndarray | None = None
 
 
+OUTCOMES = ("goal", "collision", "timeout")
+"""How a finished episode ends (``outcome``), in the order tables list them."""
+
+
 def outcome(reached_goal: bool, collided: bool, timed_out: bool) -> str:
     """How an episode ended, by the environment's precedence (a goal beats a collision).
 

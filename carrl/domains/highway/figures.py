@@ -65,8 +65,9 @@ def highway_trajectories(
     n_times: int = 4,
     behind: float = 30.0,
     ahead: float = 80.0,
+    columns: int = 2,
 ) -> Figure:
-    """Snapshots of each episode (rows) at the same decision times (columns), on the road.
+    """Snapshots of each episode (a block of rows) at the same decision times, on the road.
 
     Each panel shows ``behind`` + ``ahead`` metres of road around the ego car (blue) before the
     decision: every other car where it really is (red), the sensed positions of the 4 observed
@@ -80,20 +81,30 @@ def highway_trajectories(
     :param n_times: the number of default times.
     :param behind: metres of road shown behind the ego car.
     :param ahead: metres of road shown ahead of it.
+    :param columns: snapshots per row: the times of one episode wrap onto further rows, so the
+        figure fits a page's column at a readable text size (2: about 9 inches wide).
     """
     if len(episodes) == 0 or len(episodes) != len(labels):
         raise ValueError("need one label per episode")
+    if isinstance(columns, bool) or not isinstance(columns, int) or columns < 1:
+        raise ValueError(f"columns must be an integer >= 1, got {columns!r}")
     times = snapshot_times(episodes, n_times) if times is None else [int(t) for t in times]
     if not times or min(times) < 0:
         raise ValueError(f"times must be non-negative decision indices, got {times}")
+    columns = min(columns, len(times))
+    per_episode = -(-len(times) // columns)  # rows of snapshots per episode
     with sns.axes_style("white"):
-        fig = Figure(figsize=(3.4 * len(times), 1.35 * len(episodes) + 0.7),
+        fig = Figure(figsize=(4.6 * columns, 1.6 * per_episode * len(episodes) + 0.8),
                      layout="constrained")
-        axes = fig.subplots(len(episodes), len(times), squeeze=False)
+        axes = fig.subplots(per_episode * len(episodes), columns, squeeze=False)
+        for row in range(len(episodes)):  # the wrapped block's empty panels
+            for i in range(len(times), per_episode * columns):
+                axes[row * per_episode + i // columns, i % columns].set_visible(False)
         for row, (episode, label) in enumerate(zip(episodes, labels, strict=True)):
             v = episode.vehicles
-            for col, t_want in enumerate(times):
-                ax = axes[row, col]
+            for i, t_want in enumerate(times):
+                col = i % columns
+                ax = axes[row * per_episode + i // columns, col]
                 ended = t_want >= episode.steps
                 t = min(t_want, episode.steps)  # the final state once the episode has ended
                 ego = v[t, 0, :2]
@@ -116,17 +127,17 @@ def highway_trajectories(
                     what = f"t = {t} s: {episode.outcome}"
                     if episode.outcome == "crashed":
                         ax.plot(*ego, "*", color="gold", mec="k", ms=14)
-                ax.set_title(what, fontsize="small")
+                ax.set_title(what, fontsize=11)
                 ax.set_yticks([0, 4, 8])
-                ax.tick_params(labelsize="x-small")
+                ax.tick_params(labelsize=9)
                 if col == 0:
-                    ax.set_ylabel(f"{label}\ny (m)", fontsize="small")
-            axes[row, -1].annotate(
+                    ax.set_ylabel(f"{label}\ny (m)", fontsize=11)
+            axes[row * per_episode, columns - 1].annotate(
                 f"{episode.outcome} after {episode.steps} s, {episode.speed:.1f} m/s",
                 (1.02, 0.5), xycoords="axes fraction", rotation=90, va="center",
-                fontsize="x-small")
+                fontsize=9)
         fig.supxlabel("x along the road (m); ego car blue, other cars red, sensed positions x, "
-                      "CARRL's eps boxes dashed", fontsize="small")
+                      "CARRL's eps boxes dashed", fontsize=11)
     return fig
 
 
