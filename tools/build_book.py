@@ -37,6 +37,7 @@ import nbformat
 import papermill
 
 from carrl.io import atomic_write, atomic_write_text
+from carrl.paper.headlines import write_headlines
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = ROOT / "notebooks"
@@ -356,7 +357,9 @@ def missing_pages(out_dir: Path) -> list[str]:
 def stage_book(out_dir: Path) -> Path:
     """The book's sources to build for ``out_dir``: ``book/`` itself for ``book/_generated``,
     else a copy of ``book/`` in ``out_dir/_book`` whose ``_generated`` holds ``out_dir``'s pages
-    and files (a copy, not a link: Sphinx would walk a link back into ``out_dir`` forever)."""
+    and files (a copy, not a link: Sphinx would walk a link back into ``out_dir`` forever).
+    The intro's headline results are written from ``out_dir``'s records first."""
+    write_headlines(out_dir)
     if out_dir == GENERATED.resolve():
         return BOOK
     staged = out_dir / STAGED_BOOK

@@ -14,6 +14,9 @@ import nbformat
 import pytest
 from repo import ROOT  # tests/repo.py
 
+from carrl.paper.claims import Claim, write_record
+from carrl.paper.headlines import HEADLINES_FILE
+
 _spec = importlib.util.spec_from_file_location("build_book", ROOT / "tools" / "build_book.py")
 build_book = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(build_book)
@@ -168,8 +171,13 @@ def test_another_output_folder_gets_its_own_copy_of_the_book(layout: dict[str, P
     (out / "01_tiny.ipynb").write_text("{}")
     (out / "figures" / "a.png").write_bytes(b"png")
     (out / ".outputs").mkdir()
+    claim = Claim("Fig. 3", "the paper's words", "ours", "rule", "partly")
+    for folder in (out, layout["generated"]):
+        write_record(folder, "03_tiny", {}, [claim])
     assert build_book.stage_book(layout["generated"].resolve()) == layout["book"]
+    assert "**partly**" in (layout["generated"] / HEADLINES_FILE).read_text()
     staged = build_book.stage_book(out)
+    assert "the paper's words" in (staged / "_generated" / HEADLINES_FILE).read_text()
     assert staged == out / "_book"
     assert (staged / "intro.md").is_file()
     assert (staged / "_generated" / "01_tiny.ipynb").is_file()
