@@ -34,8 +34,11 @@ scale: float = 1.0  # m
 # %%
 from pathlib import Path
 
+from carrl.paper.claims import Claim, write_record
+
 Path(out_dir, "figures").mkdir(parents=True, exist_ok=True)
 Path(out_dir, "figures", f"{name}.png").write_bytes(b"not really a png")
+write_record(out_dir, "01_tiny", {"scale": scale}, [Claim("Fig. 0", "tiny", "ok", "rule", "partly")])
 if fail:
     raise RuntimeError("this notebook fails on purpose")
 '''
