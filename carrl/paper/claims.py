@@ -417,8 +417,8 @@ def claims_markdown(claims: Sequence[Claim], paper_column: str = "paper",
 
     :param claims: the claims, in order.
     :param paper_column: what the quote is (``carrl.paper.protocol.paper_label``).
-    :param extra: more verdict columns by heading, one entry per claim (e.g. the verdicts
-        without the blocked episodes).
+    :param extra: more columns by heading, one entry per claim (e.g. the verdicts without the
+        blocked episodes); a column of verdicts gets its counts too.
     """
     table = claims_table(claims, paper_column)  # checks the claims
     extra = dict(extra or {})
@@ -427,8 +427,8 @@ def claims_markdown(claims: Sequence[Claim], paper_column: str = "paper",
             raise ValueError(f"extra column {heading!r} has {len(values)} entries for "
                              f"{len(table)} claims")
     lines = [f"**Verdicts**: {verdict_counts(list(table['verdict']))}."]
-    if extra:
-        for heading, values in extra.items():
+    for heading, values in extra.items():
+        if set(values) <= set(VERDICTS):  # a column of verdicts: counted too
             lines.append(f"{heading}: {verdict_counts(list(values))}.")
     rows = list(claims)
     start = 0

@@ -7,6 +7,7 @@ crosses, the shipped (selected) network in red.
 
 from __future__ import annotations
 
+import textwrap
 from collections.abc import Sequence
 
 import numpy as np
@@ -117,7 +118,8 @@ def recovery_vs_diagnosis(networks: pd.DataFrame, xs: Sequence[tuple[str, str]],
     """
     require_columns(networks, ["seed", y, *[c for c, _ in xs]], "per-network table")
     with sns.axes_style("whitegrid"):
-        fig = Figure(figsize=(4.3 * len(xs), 3.8), layout="constrained")
+        # about 10 inches for three panels: the text stays readable at a page's column width
+        fig = Figure(figsize=(3.3 * len(xs), 3.8), layout="constrained")
         axes = np.atleast_1d(fig.subplots(1, len(xs), sharey=True))
         for ax, (column, label) in zip(axes, xs, strict=True):
             mine = (networks["seed"] == shipped_seed).to_numpy()
@@ -126,8 +128,8 @@ def recovery_vs_diagnosis(networks: pd.DataFrame, xs: Sequence[tuple[str, str]],
                     ms=8, label="shipped network" if mine.any() else None)
             ax.axhline(0.5, ls="--", color="k", lw=0.8)
             ax.axhline(0.0, color="k", lw=0.8)
-            ax.set_xlabel(label)
-        axes[0].set_ylabel("share of the noise loss recovered, eps = 0.05")
+            ax.set_xlabel(textwrap.fill(label, 28))
+        axes[0].set_ylabel(textwrap.fill("share of the noise loss recovered, eps = 0.05", 30))
         if (networks["seed"] == shipped_seed).any():
             axes[0].legend(fontsize="small")
     return fig

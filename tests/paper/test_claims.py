@@ -249,7 +249,7 @@ def test_claims_markdown_quotes_once_and_counts_first() -> None:
              for x, verdict in ((5, "reproduced"), (7, "partly"), (9, "partly"))]
     other = Claim("Fig. 3b", "reward | rises", "0.8", "reward: above", "not reproduced")
     text = claims_markdown([*block, other], "paper (5 x 100)",
-                           {"without blocked": ["partly"] * 4})
+                           {"without blocked": ["partly"] * 4, "ours without": list("abcd")})
     lines = text.splitlines()
     assert lines[0] == ("**Verdicts**: **1 reproduced**, **2 partly**, "
                         "**1 not reproduced**.")
@@ -258,7 +258,8 @@ def test_claims_markdown_quotes_once_and_counts_first() -> None:
     assert text.count(quote) == 1 and text.count("collisions: below eps 0") == 1
     assert "reward \\| rises" in text  # a | inside a cell would split it
     rows = [line for line in lines if line.startswith("| Fig.")]
-    assert len(rows) == 4 and all(row.count(" | ") == 3 for row in rows)
+    assert len(rows) == 4 and all(row.count(" | ") == 4 for row in rows)
+    assert "ours without:" not in text  # not verdicts: not counted
     mixed = [Claim("Fig. 4", quote, "r", rule, "partly") for rule in ("rule a", "rule b")]
     mixed_text = claims_markdown(mixed)
     assert "| figure | ours | rule | verdict |" in mixed_text and "*Rule*" not in mixed_text
