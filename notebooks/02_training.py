@@ -37,7 +37,7 @@ from pathlib import Path
 import pandas as pd
 from IPython.display import Markdown, display
 
-from carrl.figures import save_figure
+from carrl.figures import save_figure, table
 from carrl.models import MODELS_DIR
 from carrl.paper.claims import write_record
 from carrl.paper.figures import training_curves
@@ -77,7 +77,8 @@ for name, record in records.items():
         }
     )
 rows_runs = rows
-display(pd.DataFrame(rows).set_index("model"))
+display(table(pd.DataFrame(rows).set_index("model"), digits={"learning rate": 5, "steps/s": 0},
+              index=True))
 
 # %% [markdown]
 # ## Learning curves
@@ -117,7 +118,7 @@ for name in logs:
                 row["goal reached (%)"] = fmt(point["reached_goal"], 100)
                 row["collisions (%)"] = fmt(point["collided"], 100)
             rows.append(row)
-    display(Markdown(f"**{name}**"), pd.DataFrame(rows).set_index("opponent"))
+    display(Markdown(f"**{name}**"), table(pd.DataFrame(rows).set_index("opponent"), index=True))
 
 # %%
 final = {name: log.tail(100) for name, log in logs.items()}
