@@ -88,14 +88,14 @@ ship: $(STAMP)
 	$(PY) -m carrl train cartpole --ship
 	$(PY) -m carrl train collision-avoidance --ship
 	$(PY) benchmarks/bench_train.py --json $(CACHE)/bench_train.json
-	$(PY) -m carrl card cartpole
-	$(PY) -m carrl card collision-avoidance --benchmark $(CACHE)/bench_train.json
+	$(PY) -m carrl card cartpole --ship
+	$(PY) -m carrl card collision-avoidance --ship --benchmark $(CACHE)/bench_train.json
 
 # Our highway driver (beyond the paper; hours on a shared 2-core machine): retrain it over the
 # shipped model, re-card it, and regenerate its shipped sweep rows (carrl/data/results) on 2 cores.
 ship-highway: $(STAMP)
 	$(PY) -m carrl train highway --ship
-	$(PY) -m carrl card highway
+	$(PY) -m carrl card highway --ship
 	$(PY) -m carrl results highway --regenerate --jobs 2
 
 # Speed claims, each measured side by side in one run (see each script's docstring).

@@ -6,7 +6,7 @@ runs do the same work per transition (one gradient step per 4 transitions in the
 collision-avoidance config: ``train_freq=4`` with 1 env, ``train_freq=1, gradient_steps=2``
 with 8) and start learning at once (``learning_starts=0``), so the ratio is the env's. One torch
 thread (the machine is shared); the ratio is what carries over. ``--json PATH`` also writes the
-result for a model card (``carrl card collision-avoidance --benchmark PATH``).
+result for a model card (``carrl card collision-avoidance --ship --benchmark PATH``).
 
     .venv/bin/python benchmarks/bench_train.py [--config collision-avoidance] [--steps 3000]
         [--seed 0] [--json PATH]

@@ -1,19 +1,24 @@
 """The ``carrl`` command (also ``python -m carrl``): what users do, one subcommand each.
 
     carrl train NAME [--seed S] [--steps N] [--out DIR | --ship]   train a DQN (a run folder)
-    carrl card NAME [--folder DIR] [--benchmark JSON]               evaluate, write the model card
+    carrl card NAME [--folder DIR | --ship] [--benchmark JSON]      evaluate, write the model card
     carrl sweep MODEL --eps 0 0.1 --perturbation fgst:0.23 ...      an evaluation grid to CSV
     carrl record OUT.rrd [--eps 0.1] [--noise 0.2] ...              one episode to a rerun file
     carrl results NAME [--regenerate --jobs 2 | --kinds none ...]   verify shipped sweep rows
 
 Thin on purpose: argument parsing and calls into the package modules, nothing else. Each
-subcommand is one ``_add_*`` function registering its parser and the call it makes.
+subcommand is one ``_add_*`` function registering its parser and the call it makes. Every
+argument is checked before any work starts (argparse types for single values, the package's own
+checks for the rest, output paths by ``carrl.io.check_output``); a bad one ends the command with
+one line naming the fix and exit status 2, Ctrl-C with one line and status 130. Nothing the
+package data ships is rewritten unless ``--ship`` says so.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -33,19 +38,69 @@ from carrl.experiments.results import (
     ship_results,
     verify_results,
 )
-from carrl.experiments.stats import summarize
+from carrl.experiments.stats import summarize, summary_text
 from carrl.experiments.sweep import SweepConfig, sweep
-from carrl.io import atomic_write
-from carrl.models import SHIPPED, load_model, shipped
+from carrl.io import atomic_write, check_output
+from carrl.models import SHIPPED, load_model, shipped, shipping_folder
 from carrl.policy import CARRLPolicy
 from carrl.study.results import study_position
 from carrl.threats.perturbations import UniformNoise
-from carrl.training.cards import render_markdown, write_card
-from carrl.training.train import CONFIGS, train
+from carrl.training.cards import (
+    card_config,
+    check_benchmark,
+    copy_of_shipped,
+    render_card,
+    render_markdown,
+    write_card,
+)
+from carrl.training.train import CONFIGS, get_config, train, trained_steps
 
 __all__ = ["main"]
 
 SUMMARY_METRICS = ("reward", "reached_goal", "collided")
+INTERRUPTED = 130
+"""The exit status after Ctrl-C (128 + SIGINT, the shell's convention)."""
+
+
+def _non_negative(text: str) -> float:
+    """A finite number >= 0 (``--eps``, ``--noise``: 0 means none)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0 (0: none), got {text!r}")
+    return value
+
+
+def _count(minimum: int) -> Callable[[str], int]:
+    """An integer >= ``minimum`` (seeds and indices: 0, counts: 1)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = minimum - 1
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}")
+        return value
+    return parse
+
+
+def _jobs(text: str) -> int:
+    """joblib's ``n_jobs``: a positive number of processes, or -1 for one per CPU."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value == 0 or value < -1:
+        raise argparse.ArgumentTypeError(f"expected a positive number of processes or -1 (one "
+                                         f"per CPU), got {text!r}")
+    return value
+
+
+def _add_overwrite(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace the output file if it exists (default: refuse)")
 
 
 def _add_train(commands: argparse._SubParsersAction) -> None:
@@ -69,6 +124,8 @@ def _add_train(commands: argparse._SubParsersAction) -> None:
 
 
 def _train(args: argparse.Namespace) -> None:
+    config = get_config(args.name)
+    asked = config.total_timesteps if args.steps is None else args.steps
     result = train(
         args.name,
         seed=args.seed,
@@ -77,14 +134,19 @@ def _train(args: argparse.Namespace) -> None:
         progress_bar=not args.no_progress,
         ship=args.ship,
     )
+    rounded = ""
+    if result.total_timesteps != asked:
+        rounded = (f" ({asked:,} asked for; SB3 trains whole rollouts, "
+                   f"{trained_steps(config, 1):,} steps each)")
     print(
-        f"{result.config.name}: {result.total_timesteps} steps in {result.wall_time_s:.1f} s "
-        f"({result.steps_per_s:.0f} steps/s) -> {result.model_path}"
+        f"{result.config.name}: {result.total_timesteps:,} steps{rounded} in "
+        f"{result.wall_time_s:.1f} s ({result.steps_per_s:.0f} steps/s) -> {result.model_path}"
     )
     if args.ship:
         print(
             f"shipped into the package data ({result.model_path.parent}); its card is stale and "
-            f"the shipped name will not load until `carrl card {args.name}` rewrites the card"
+            f"the shipped name will not load until `carrl card {args.name} --ship` rewrites the "
+            "card"
         )
 
 
@@ -92,41 +154,74 @@ def _add_card(commands: argparse._SubParsersAction) -> None:
     parser = commands.add_parser(
         "card",
         help="evaluate a model and write its model card",
-        description="Evaluate a trained model on its card's grid (carrl.experiments.sweep) "
-        "and "
-        "write the card (JSON + markdown) beside it: the shipped model by default.",
+        description="Evaluate a trained model on its card's grid (carrl.experiments.sweep) and "
+        "write its card (JSON + markdown). The shipped model is evaluated in a copy (a new run "
+        "folder in the user cache, with the archive and its files), so the shipped card changes "
+        "only with --ship; --folder DIR cards the model in DIR (a run folder of `carrl train`). "
+        "A benchmark section is kept from the card being replaced when that card describes the "
+        "same archive, unless --benchmark gives a new one.",
     )
     parser.add_argument("name", choices=sorted(SHIPPED), help="model name")
-    parser.add_argument(
-        "--folder", default=None, help="folder with the model (default: the shipped models)"
-    )
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
-    parser.add_argument("--episodes", type=int, default=None,
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--folder", default=None,
+                       help="folder with the model and its files (default: a copy of the "
+                            "shipped model in a new run folder)")
+    where.add_argument("--ship", action="store_true",
+                       help="rewrite the shipped card in the package data")
+    parser.add_argument("--seeds", type=_count(0), nargs="+", default=[0, 1, 2, 3, 4],
+                        help="evaluation seeds (default: the paper's 0 1 2 3 4)")
+    parser.add_argument("--episodes", type=_count(1), default=None,
                         help="episodes per seed and point (default: the card's, 100 or fewer)")
     parser.add_argument(
         "--benchmark",
         default=None,
-        help="JSON of benchmarks/bench_train.py --json, shown in the card",
+        help="JSON of benchmarks/bench_train.py --json, shown in the card (default: the "
+             "replaced card's section, if it describes the same archive)",
     )
     parser.add_argument(
         "--markdown-only",
         action="store_true",
-        help="re-render the markdown from the card's JSON, without evaluating",
+        help="re-render the markdown from the card's JSON, without evaluating (printed, unless "
+             "--folder or --ship says which card to rewrite)",
     )
     parser.set_defaults(run=_card)
 
 
 def _card(args: argparse.Namespace) -> None:
     if args.markdown_only:
+        if args.folder is None and not args.ship:
+            card = json.loads(shipped(args.name).files().card.read_text())
+            print(render_card(card), end="")
+            return
         print(render_markdown(args.name, args.folder))
         return
     benchmark = None
     if args.benchmark is not None:
         benchmark = json.loads(Path(args.benchmark).read_text())
+        if not isinstance(benchmark, dict):
+            raise ValueError(f"--benchmark {args.benchmark} holds no JSON object; give the file "
+                             "of benchmarks/bench_train.py --json")
+        benchmark = check_benchmark(benchmark)
+    if args.ship:
+        shipping_folder()  # writable, or say how to card elsewhere
     model = shipped(args.name).files(args.folder).model
-    study = study_position(weights_digest(load_model(model))) if model.is_file() else None
-    print(write_card(args.name, args.folder, args.seeds, args.episodes, benchmark=benchmark,
-                     study=study))
+    if not model.is_file():
+        raise FileNotFoundError(f"no model {model.name} in {model.parent}; train one there "
+                                f"(`carrl train {args.name} --out {model.parent}`)")
+    card_config(args.name, model, args.seeds, args.episodes)  # its checks, before any work
+    folder = args.folder if args.ship or args.folder else copy_of_shipped(args.name)
+    study = study_position(weights_digest(load_model(model)))
+    markdown = write_card(args.name, folder, args.seeds, args.episodes, benchmark=benchmark,
+                          study=study)
+    card = json.loads(markdown.with_suffix(".json").read_text())
+    if card["benchmark"] is None:
+        kept = "no benchmark section (pass --benchmark JSON of benchmarks/bench_train.py --json)"
+    else:
+        kept = "benchmark section " + ("from --benchmark" if benchmark is not None else
+                                       "kept from the replaced card (same archive)")
+    print(f"wrote {markdown.with_suffix('.json')} and {markdown}; {kept}")
+    if not args.ship and args.folder is None:
+        print(f"the shipped card is unchanged (`carrl card {args.name} --ship` rewrites it)")
 
 
 def _perturbation(text: str) -> tuple[str, float]:
@@ -162,18 +257,26 @@ def _add_sweep(commands: argparse._SubParsersAction) -> None:
         default=[("none", 0.0)],
         help="KIND:MAGNITUDE ... with KIND uniform, fgst or pgd; or none (the default)",
     )
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
-    parser.add_argument("--episodes", type=int, default=100, help="episodes per seed and point")
+    parser.add_argument("--seeds", type=_count(0), nargs="+", default=[0, 1, 2, 3, 4],
+                        help="seeds of the episodes (default: the paper's 0 1 2 3 4)")
+    parser.add_argument("--episodes", type=_count(1), default=100,
+                        help="episodes per seed and point")
     parser.add_argument("--opponent", choices=sorted(OPPONENTS), default=None,
                         help="collision avoidance: the other agent (default: mixed)")
     parser.add_argument("--cases", choices=("paper", "generated"), default=None,
                         help="collision avoidance: the paper's cases (default) or ours")
     parser.add_argument("--method", choices=METHODS, default="fast-lin",
                         help="bound method (fast-lin: the paper's)")
-    parser.add_argument("--jobs", type=int, default=1, help="joblib worker processes")
+    parser.add_argument("--jobs", type=_jobs, default=1,
+                        help="joblib worker processes (-1: one per CPU)")
     parser.add_argument("--out", default=None, help="write the rows to a .csv or .parquet file")
+    _add_overwrite(parser)
     parser.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
     parser.set_defaults(run=_sweep)
+
+
+ROW_FORMATS = (".csv", ".parquet")
+"""What ``carrl sweep --out`` writes."""
 
 
 def _write_rows(df: pd.DataFrame, path: Path) -> None:
@@ -181,12 +284,11 @@ def _write_rows(df: pd.DataFrame, path: Path) -> None:
         ".csv": lambda tmp: df.to_csv(tmp, index=False),
         ".parquet": lambda tmp: df.to_parquet(tmp, index=False),
     }
-    if path.suffix not in writers:
-        raise ValueError(f"--out must end in .csv or .parquet, got {path.name!r}")
     atomic_write(path, writers[path.suffix])
 
 
 def _sweep(args: argparse.Namespace) -> None:
+    out = None if args.out is None else check_output(args.out, ROW_FORMATS, args.overwrite)
     if args.domain is None and args.model not in SHIPPED:
         raise ValueError(f"--domain is needed for a model file ({args.model}); one of "
                          f"{domain_names()}")
@@ -196,12 +298,13 @@ def _sweep(args: argparse.Namespace) -> None:
     config = SweepConfig(args.model, domain, eps=args.eps, perturbations=args.perturbation,
                          seeds=args.seeds, episodes=args.episodes, method=args.method, env=env)
     df = sweep(config, cache=not args.no_cache, n_jobs=args.jobs)
-    if args.out is not None:
-        _write_rows(df, Path(args.out))
-    by = ["perturbation", "magnitude", "eps"]
-    print(summarize(df, by=by, metrics=SUMMARY_METRICS).to_string(index=False))
-    if args.out is not None:
-        print(f"{len(df)} episodes -> {args.out}")
+    if out is not None:
+        _write_rows(df, out)
+    summary = summarize(df, by=["perturbation", "magnitude", "eps"], metrics=SUMMARY_METRICS)
+    print(summary_text(summary, SUMMARY_METRICS).to_string(index=False))
+    print("means with 95 % bootstrap intervals; rates in %")
+    if out is not None:
+        print(f"{len(df)} episodes -> {out}")
 
 
 def _add_record(commands: argparse._SubParsersAction) -> None:
@@ -214,29 +317,33 @@ def _add_record(commands: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("out", help="the .rrd file to write")
     parser.add_argument("--model", default="collision-avoidance", help="shipped name or .zip")
-    parser.add_argument("--eps", type=float, default=0.0, help="CARRL radius (m); 0: the DQN")
-    parser.add_argument("--noise", type=float, default=0.0, help="uniform noise sigma (m)")
-    parser.add_argument("--opponent", choices=sorted(OPPONENTS), default="noncoop")
-    parser.add_argument("--seed", type=int, default=0, help="seed (file) of the test cases")
-    parser.add_argument("--case", type=int, default=0, help="index of the case among the seed's")
+    parser.add_argument("--eps", type=_non_negative, default=0.0,
+                        help="CARRL radius (m); 0: the DQN")
+    parser.add_argument("--noise", type=_non_negative, default=0.0,
+                        help="uniform noise sigma (m); 0: no noise")
+    parser.add_argument("--opponent", choices=sorted(OPPONENTS), default="noncoop",
+                        help="the other agent's policy")
+    parser.add_argument("--seed", type=_count(0), default=0, help="seed (file) of the test cases")
+    parser.add_argument("--case", type=_count(0), default=0,
+                        help="index of the case among the seed's")
     parser.add_argument("--cases", choices=("paper", "generated"), default="paper",
                         help="the paper's test cases (default) or our generator's")
+    _add_overwrite(parser)
     parser.set_defaults(run=_record)
 
 
 def _record(args: argparse.Namespace) -> None:
-    if args.case < 0:
-        raise ValueError(f"--case must be >= 0, got {args.case}")
-    model = load_model(args.model)
-    policy = CARRLPolicy(model, args.eps, sensor=SENSED_POSITION)
-    noise = UniformNoise(args.noise, SENSED_POSITION) if args.noise > 0 else None
+    out = check_output(args.out, (".rrd",), args.overwrite)
     if args.cases == "paper":
         cases = paper_cases(args.seed, args.case + 1)[args.case:]
     else:
         cases = test_cases(args.case + 1, seed=args.seed, opponent=args.opponent)[args.case:]
+    model = load_model(args.model)
+    policy = CARRLPolicy(model, args.eps, sensor=SENSED_POSITION)
+    noise = UniformNoise(args.noise, SENSED_POSITION) if args.noise > 0 else None
     runs = rollout(policy, cases, args.opponent, noise, keys=[[args.seed, args.case]])
     radius = policy.radius(runs.observed_obs[0])[0]
-    path = record_rollout(args.out, runs, 0, eps=radius, bounds=args.eps > 0)
+    path = record_rollout(out, runs, 0, eps=radius, bounds=args.eps > 0)
     (episode,) = runs.episodes([0])
     steps = int(runs.steps[0])
     print(f"{episode.outcome} after {steps} steps against {episode.opponent} -> {path}")
@@ -254,22 +361,29 @@ def _add_results(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("name", choices=sorted(RESULTS), help="result table")
     parser.add_argument("--regenerate", action="store_true",
                         help="recompute every row and write the table into the package data")
-    parser.add_argument("--jobs", type=int, default=1, help="joblib worker processes")
-    parser.add_argument("--episodes", type=int, default=1,
-                        help="verify: episodes per seed and grid point to recompute")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0],
-                        help="verify: the seeds whose first episodes are recomputed")
+    parser.add_argument("--jobs", type=_jobs, default=1,
+                        help="joblib worker processes (-1: one per CPU)")
+    parser.add_argument("--episodes", type=_count(1), default=None,
+                        help="verify: episodes per seed and grid point to recompute (default 1)")
+    parser.add_argument("--seeds", type=_count(0), nargs="+", default=None,
+                        help="verify: the seeds whose first episodes are recomputed (default 0; "
+                             "each one of the table's)")
     parser.add_argument("--kinds", nargs="+", default=None,
                         help="verify: only these perturbation kinds (default: every point)")
     parser.set_defaults(run=_results)
 
 
 def _results(args: argparse.Namespace) -> None:
+    chosen = [f"--{name}" for name in ("episodes", "seeds", "kinds")
+              if getattr(args, name) is not None]
+    if args.regenerate and chosen:
+        raise ValueError(f"{' and '.join(chosen)} choose what a check recomputes; --regenerate "
+                         "recomputes the whole table: drop one or the other")
     if args.regenerate:
         path = ship_results(args.name, n_jobs=args.jobs, progress=True)
         print(f"{len(load_results(args.name)[0])} rows -> {path}")
         return
-    checked = verify_results(args.name, episodes=args.episodes, seeds=args.seeds,
+    checked = verify_results(args.name, episodes=args.episodes or 1, seeds=args.seeds or [0],
                              kinds=args.kinds, n_jobs=args.jobs).comparison
     print(f"{args.name}: {checked.rows} recomputed rows equal the shipped ones ({checked.values} "
           f"values; largest relative difference {checked.max_rel_diff:.1e}; {checked.ties} near "
@@ -285,7 +399,8 @@ REGISTRARS: list[Callable[[argparse._SubParsersAction], None]] = [
 ]
 """One function per subcommand, in ``--help`` order; more commands (tune, study) go here."""
 
-USER_ERRORS = (ValueError, FileNotFoundError, PermissionError, StaleResultsError)
+USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError, IsADirectoryError,
+               NotADirectoryError, PermissionError, StaleResultsError)
 """Errors that report bad input or a missing file: shown as one line, not a traceback."""
 
 
@@ -306,10 +421,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``carrl`` command; bad input prints one error line and returns 2.
 
-    Unparsable arguments and ``--help`` exit through argparse (``SystemExit``), as usual.
+    Unparsable arguments and ``--help`` exit through argparse (``SystemExit``), as usual. Ctrl-C
+    prints one line and returns 130 (files are written atomically: none is left half-written).
 
     :param argv: the arguments after ``carrl`` (default ``sys.argv[1:]``).
-    :return: the exit status: 0, or 2 after an error line.
+    :return: the exit status: 0; 2 after an error line; 130 after Ctrl-C.
     """
     args = build_parser().parse_args(argv)
     try:
@@ -317,6 +433,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except USER_ERRORS as error:
         print(f"carrl {args.command}: error: {error}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"carrl {args.command}: interrupted", file=sys.stderr)
+        return INTERRUPTED
     return 0
 
 

@@ -30,6 +30,7 @@ __all__ = [
     "atomic_write_text",
     "batch_rows",
     "cache_dir",
+    "check_output",
     "ensure_writable",
     "remove_orphans",
     "sha256_bytes",
@@ -212,6 +213,41 @@ def ensure_writable(folder: str | os.PathLike[str]) -> Path:
             f"cannot write to {path} ({error.strerror or error}); set CARRL_CACHE_DIR to a "
             "writable folder"
         ) from error
+    return path
+
+
+def check_output(path: str | os.PathLike[str], suffixes: tuple[str, ...],
+                 overwrite: bool = False) -> Path:
+    """Check, before any work, that a result can be written to the file ``path``.
+
+    Refused with a ``ValueError`` naming the fix: a suffix not in ``suffixes``; an existing
+    folder at ``path``; an existing file unless ``overwrite``; a file where a parent folder
+    should be. Missing parent folders are fine (the writers create them), but the nearest
+    existing one must be writable (else ``PermissionError``). Nothing is created here.
+
+    :param path: the output file.
+    :param suffixes: the allowed extensions, with the dot (``(".csv", ".parquet")``).
+    :param overwrite: whether an existing file may be replaced.
+    :return: ``path`` as a ``Path``.
+    """
+    path = Path(path).expanduser()
+    if path.suffix not in suffixes:
+        raise ValueError(f"{path} must end in {' or '.join(suffixes)}; rename it")
+    if path.is_dir():
+        raise ValueError(f"{path} is a folder; give a file name inside it, e.g. "
+                         f"{path / ('out' + suffixes[0])}")
+    if path.exists() and not overwrite:
+        raise ValueError(f"{path} exists; choose another name, or replace it (--overwrite; "
+                         "overwrite=True in Python)")
+    parent = path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ValueError(f"{parent} is a file, so {path} cannot be written below it; choose "
+                         "another folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise PermissionError(f"cannot write to {parent} (no permission); choose another folder "
+                              f"for {path.name}")
     return path
 
 

@@ -135,7 +135,8 @@ def shipping_folder() -> Path:
 def _remedy(name: str) -> str:
     return (
         f"retrain and ship it with `carrl train {name} --ship` (or `make ship`), then re-card it "
-        f"with `carrl card {name}`; a card alone is rewritten by `carrl card {name}`"
+        f"with `carrl card {name} --ship`; a card alone is rewritten by `carrl card {name} "
+        "--ship`"
     )
 
 
@@ -155,7 +156,7 @@ def verify_shipped(name: str) -> Path:
     if not paths.card.is_file():
         raise FileNotFoundError(
             f"the card of shipped model {name!r} is missing ({paths.card}); "
-            f"write it with `carrl card {name}`"
+            f"write it with `carrl card {name} --ship`"
         )
     try:
         expected = json.loads(paths.card.read_text())["sha256"]

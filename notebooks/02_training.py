@@ -95,7 +95,7 @@ fig
 #
 # Exploration off, the paper's protocol (5 seeds x 100 episodes, `carrl.experiments.sweep.sweep`),
 # no perturbation, as recorded in each model's card (`carrl/data/models/*.json`, regenerated from
-# the shipped files by `carrl card NAME`). Means with 95 % bootstrap intervals.
+# the shipped files by `carrl card NAME --ship`). Means with 95 % bootstrap intervals.
 
 # %%
 def fmt(stat: dict, scale: float = 1.0) -> str:

@@ -103,7 +103,7 @@ model_file = shipped("cartpole").files().model
 if weights_digest(load_model("cartpole")) != results.network_record(SHIPPED)["weights_sha256"]:
     raise ValueError(f"the shipped model {model_file} is not the study's selected network "
                      f"(seed {SHIPPED}); ship it with `python -m carrl.study ship --run-dir RUN "
-                     "--to carrl/data/models --force` and `carrl card cartpole`")
+                     "--to carrl/data/models --force` and `carrl card cartpole --ship`")
 if config.seed != SHIPPED:
     raise ValueError(f"CONFIGS['cartpole'].seed is {config.seed}, the selection says {SHIPPED}")
 table_check = check_table(results)

@@ -22,11 +22,16 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-__all__ = ["BestEps", "best_eps_bootstrap", "bootstrap_means", "check_rows", "mean_interval",
-           "METRICS", "pearson", "percentile_interval", "resample_indices", "summarize"]
+__all__ = ["BestEps", "best_eps_bootstrap", "bootstrap_means", "check_rows", "interval_text",
+           "mean_interval", "METRIC_LABELS", "METRICS", "RATES", "pearson",
+           "percentile_interval", "resample_indices", "summary_text", "summarize"]
 
 METRICS = ("reward", "collided", "reached_goal", "timed_out", "steps", "certified_rate")
 """The per-episode metrics ``summarize`` reports by default (a sweep's outcome columns)."""
+RATES = frozenset({"reached_goal", "collided", "timed_out", "certified_rate"})
+"""The metrics that are shares of episodes or steps: shown in % (model cards, ``carrl sweep``)."""
+METRIC_LABELS = {"reward": "reward", "reached_goal": "goal %", "collided": "collision %"}
+"""Column headings of the metrics in printed tables (the model cards' own)."""
 
 
 def resample_indices(rng: np.random.Generator, n: int, n_boot: int) -> np.ndarray:
@@ -125,6 +130,41 @@ def summarize(
             row[f"{m}_mean"], row[f"{m}_lo"], row[f"{m}_hi"] = vals[:, j].mean(), lo[j], hi[j]
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def interval_text(mean: float, lo: float, hi: float, percent: bool, digits: int) -> str:
+    """``mean [lo, hi]`` with ``digits`` decimals, times 100 for a rate (``percent``): how the
+    model cards and ``carrl sweep`` print an estimate.
+
+    :param mean: the estimate.
+    :param lo: its interval's lower end.
+    :param hi: its upper end.
+    :param percent: show the three in % (a rate in [0, 1]).
+    :param digits: decimals shown.
+    """
+    scale = 100.0 if percent else 1.0
+    return f"{mean * scale:.{digits}f} [{lo * scale:.{digits}f}, {hi * scale:.{digits}f}]"
+
+
+def summary_text(summary: pd.DataFrame, metrics: Sequence[str], digits: int = 3) -> pd.DataFrame:
+    """``summarize``'s table for printing: one ``mean [lo, hi]`` column per metric, rates in %
+    with one decimal (as the model cards), other metrics with ``digits`` decimals.
+
+    :param summary: the output of ``summarize`` for ``metrics``.
+    :param metrics: the metrics summarised, in column order.
+    :param digits: decimals of the metrics that are not rates.
+    """
+    check_rows(summary, [f"{m}_{part}" for m in metrics for part in ("mean", "lo", "hi")])
+    keep = [c for c in summary.columns if not any(c.startswith(f"{m}_") for m in metrics)]
+    out = summary[keep].copy()
+    for m in metrics:
+        percent = m in RATES
+        out[METRIC_LABELS.get(m, f"{m} %" if percent else m)] = [
+            interval_text(row[f"{m}_mean"], row[f"{m}_lo"], row[f"{m}_hi"], percent,
+                          1 if percent else digits)
+            for _, row in summary.iterrows()
+        ]
+    return out
 
 
 def pearson(x: np.ndarray, y: np.ndarray) -> np.ndarray:

@@ -23,7 +23,7 @@ import dataclasses
 import math
 import os
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -83,6 +83,14 @@ def _number(name: str, value: Any) -> float:
     if not math.isfinite(value) or value < 0:
         raise ValueError(f"{name} must be finite and >= 0, got {value}")
     return value
+
+
+def _sequence(name: str, value: Any, example: str) -> tuple:
+    """``value`` as a tuple; a lone number or a string is refused (``eps=0.1`` means ``(0.1,)``,
+    but saying so is clearer than guessing)."""
+    if isinstance(value, str | bytes) or not isinstance(value, Iterable):
+        raise TypeError(f"{name} must be a sequence of {example}; got {value!r}")
+    return tuple(value)
 
 
 def _distinct(name: str, values: Sequence[Any]) -> tuple:
@@ -163,9 +171,10 @@ class SweepConfig:
         set_ = object.__setattr__
         domain = get_domain(self.domain)
         set_(self, "domain", domain.name)
-        set_(self, "eps", _distinct("eps", [_number("eps", e) for e in self.eps]))
+        eps = _sequence("eps", self.eps, "radii, e.g. (0.1,) or [0, 0.1]")
+        set_(self, "eps", _distinct("eps", [_number("eps", e) for e in eps]))
         set_(self, "perturbations", _perturbation_pairs(self.perturbations))
-        seeds = [s for s in self.seeds]
+        seeds = list(_sequence("seeds", self.seeds, "seeds, e.g. (0,) or range(5)"))
         for s in seeds:
             if isinstance(s, bool) or not isinstance(s, int | np.integer) or s < 0:
                 raise ValueError(f"seeds must be non-negative integers, got {s!r}")
@@ -179,7 +188,8 @@ class SweepConfig:
         set_(self, "p", check_p(self.p))
         for name in ("eps_scale", "magnitude_scale"):
             if getattr(self, name) is not None:
-                scale = tuple(_number(name, v) for v in getattr(self, name))
+                values = _sequence(name, getattr(self, name), "multipliers, one per component")
+                scale = tuple(_number(name, v) for v in values)
                 if len(scale) != sensor.k:
                     raise ValueError(f"{name} needs {sensor.k} values (one per error component "
                                      f"of sensor {sensor.name!r}), got {len(scale)}")

@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from carrl.experiments.stats import METRIC_LABELS, interval_text
+
 __all__ = [
     "HIGHWAY_BAR",
     "PAPER_OPPONENTS",
@@ -33,7 +35,7 @@ UNBLOCKED = "all, not blocked"
 HIGHWAY_BAR = {"crashed": 0.15, "speed": 20.0}
 """Our bar for a competent highway driver: at most 15 % crashes in 30 s, faster than 20 m/s (the
 bottom of highway-fast-v0's rewarded speed range, 20-30 m/s)."""
-_DEFAULT_LABELS = {"reward": "reward", "reached_goal": "goal %", "collided": "collision %"}
+_DEFAULT_LABELS = METRIC_LABELS
 
 
 @dataclass(frozen=True)
@@ -89,9 +91,7 @@ def find_point(
 
 
 def _fmt(stat: Mapping[str, Any], percent: bool, digits: int) -> str:
-    scale = 100.0 if percent else 1.0
-    lo, hi = (v * scale for v in stat["ci95"])
-    return f"{stat['mean'] * scale:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+    return interval_text(stat["mean"], *stat["ci95"], percent, digits)
 
 
 def _mark(ok: bool) -> str:

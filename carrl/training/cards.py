@@ -7,13 +7,14 @@ also records the archive's sha256, which ``carrl.models.load_model`` checks befo
 shipped model. A model that is one of the CartPole study's networks also gets the study's
 selection rule and its place among the study's networks: the caller passes it
 (``carrl.study.results.study_position``; ``carrl card`` does). ``carrl card NAME`` is the command
-line.
+line (it cards a copy of a shipped model unless ``--ship``).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -43,7 +44,7 @@ from carrl.training.card_text import (
     highway_bar,
 )
 from carrl.training.card_text import render_card as render_with
-from carrl.training.train import get_config
+from carrl.training.train import get_config, new_run_folder
 
 __all__ = [
     "BENCHMARK_KEYS",
@@ -53,6 +54,8 @@ __all__ = [
     "card_episodes",
     "card_metrics",
     "card_points",
+    "check_benchmark",
+    "copy_of_shipped",
     "find_point",
     "render_card",
     "render_markdown",
@@ -248,7 +251,12 @@ BENCHMARK_KEYS = (
 """What a card's benchmark section needs (``benchmarks/bench_train.py --json`` writes them)."""
 
 
-def _checked_benchmark(benchmark: Mapping[str, Any] | None) -> dict[str, Any] | None:
+def check_benchmark(benchmark: Mapping[str, Any] | None) -> dict[str, Any] | None:
+    """The card's benchmark section from ``benchmark`` (``BENCHMARK_KEYS``), checked; None stays
+    None. Raises ``TypeError``/``ValueError`` for anything else.
+
+    :param benchmark: what ``benchmarks/bench_train.py --json`` wrote, or None.
+    """
     if benchmark is None:
         return None
     if not isinstance(benchmark, Mapping):
@@ -285,6 +293,24 @@ def _writable_files(name: str, models_dir: str | os.PathLike[str] | None) -> Mod
     return paths
 
 
+def copy_of_shipped(name: str) -> Path:
+    """A new run folder (``runs/<name>-card-<time>`` in the per-user cache) holding copies of
+    the shipped model ``name``'s files (archive, training record and log, card JSON and
+    markdown): ``carrl card`` re-evaluates the copy, so that the package data changes only when
+    asked (``--ship``).
+
+    :param name: a shipped model's name.
+    :return: the new folder.
+    """
+    source = shipped(name).files()
+    folder = new_run_folder(f"{name}-card")
+    copy = ModelFiles(folder, source.stem)
+    for part in ("model", "log", "record", "card", "card_markdown"):
+        if getattr(source, part).is_file():
+            shutil.copyfile(getattr(source, part), getattr(copy, part))
+    return folder
+
+
 def write_card(
     name: str,
     models_dir: str | os.PathLike[str] | None = None,
@@ -304,21 +330,26 @@ def write_card(
     :param seeds: the evaluation seeds.
     :param episodes_per_seed: episodes per seed (default the card's own, ``card_episodes``).
     :param benchmark: the training-speed measurement of ``benchmarks/bench_train.py`` to show
-        (``BENCHMARK_KEYS``), or None for no such section.
+        (``BENCHMARK_KEYS``), or None: keep the benchmark section of the card being replaced
+        when that card describes the same archive (same sha256), else no such section (a new
+        archive was trained by another run than the one measured).
     :param study: the model's place in the CartPole study (``carrl.study.results.study_position``),
         or None.
     :return: the markdown card's path.
     """
     config = get_config(name)
     paths = _writable_files(name, models_dir)
-    benchmark = _checked_benchmark(benchmark)
+    benchmark = check_benchmark(benchmark)
     model = load_model(paths.model)
     record = json.loads(paths.record.read_text()) if paths.record.is_file() else None
     grid = _spec(name).grid()
     del grid["episodes_per_seed"]
     sweep_config = card_config(name, paths.model, seeds, episodes_per_seed)
-    df = sweep(sweep_config, cache=False, progress=False)
     digest = sha256_file(paths.model)
+    previous = json.loads(paths.card.read_text()) if paths.card.is_file() else {}
+    if benchmark is None and previous.get("sha256") == digest:
+        benchmark = previous.get("benchmark")
+    df = sweep(sweep_config, cache=False, progress=False)
     card = {
         "model": paths.model.name,
         "sha256": digest,
@@ -356,7 +387,9 @@ def render_markdown(name: str, models_dir: str | os.PathLike[str] | None = None)
     """
     paths = _writable_files(name, models_dir)
     if not paths.card.is_file():
-        raise FileNotFoundError(f"no card to render at {paths.card}; run `carrl card {name}`")
+        where = "--ship" if models_dir is None else f"--folder {paths.folder}"
+        raise FileNotFoundError(f"no card to render at {paths.card}; run `carrl card {name} "
+                                f"{where}`")
     atomic_write_text(paths.card_markdown, render_card(json.loads(paths.card.read_text())))
     return paths.card_markdown
 

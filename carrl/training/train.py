@@ -8,7 +8,8 @@ writes the model archive, a per-episode CSV log and a JSON record of the run int
 Training never overwrites the shipped models unless asked to: by default a run goes to a new
 folder under the per-user cache (``carrl.io.cache_dir("runs")``); ``ship=True`` writes into the
 package data instead (``carrl.models.MODELS_DIR``), after which the model card must be rewritten
-(``carrl card NAME``) before the shipped name loads again. ``carrl train`` is the command line.
+(``carrl card NAME --ship``) before the shipped name loads again. ``carrl train`` is the command
+line.
 
 SB3's own logger is replaced by an empty one, so no TensorBoard files and no ``/tmp/SB3-*``
 folders are written.
@@ -32,9 +33,10 @@ from typing import Any
 import numpy as np
 import torch
 from stable_baselines3 import DQN
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, ProgressBarCallback
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecEnv
+from tqdm.rich import tqdm
 
 from carrl.domains import get_domain
 from carrl.experiments.episodes import run_episodes
@@ -51,9 +53,11 @@ __all__ = [
     "build_model",
     "get_config",
     "make_train_env",
+    "new_run_folder",
     "run_folder",
     "selection_score",
     "train",
+    "trained_steps",
 ]
 
 
@@ -405,9 +409,18 @@ def run_folder(config: TrainConfig, seed: int) -> Path:
     :param config: the training config (its name).
     :param seed: the run's seed.
     """
+    return new_run_folder(f"{config.name}-seed{seed}")
+
+
+def new_run_folder(label: str) -> Path:
+    """A new, empty folder ``runs/<label>-<time>`` under the per-user cache (``run_folder``;
+    ``carrl card`` evaluates a shipped model's copy in one).
+
+    :param label: the folder name's start, e.g. ``cartpole-seed0``.
+    """
     root = cache_dir("runs")
     ensure_writable(root)
-    base = f"{config.name}-seed{seed}-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
+    base = f"{label}-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
     for attempt in range(1, 1_000):
         folder = root / (base if attempt == 1 else f"{base}-{attempt}")
         try:
@@ -416,6 +429,41 @@ def run_folder(config: TrainConfig, seed: int) -> Path:
             continue
         return folder
     raise FileExistsError(f"could not create a fresh run folder {root / base}-N")
+
+
+def trained_steps(config: TrainConfig, steps: int) -> int:
+    """The environment steps SB3 trains when asked for ``steps``.
+
+    An off-policy SB3 algorithm collects whole rollouts of ``train_freq`` steps in each of
+    ``n_envs`` envs and compares the total with ``steps`` only between rollouts, so the run goes
+    on to the next multiple of ``train_freq * n_envs`` (CartPole, 256 x 1: 5,000 -> 5,120; the
+    shipped model: 60,000 -> 60,160). ``train`` still hands SB3 ``steps`` (the exploration
+    schedule is a fraction of it, so the rounded number would train another model) and reports
+    this number: the progress bar's total and the record's ``total_timesteps``.
+
+    :param config: the training config (its ``train_freq`` and ``n_envs``).
+    :param steps: the steps asked for, >= 1.
+    """
+    freq = config.dqn.get("train_freq", 4)  # SB3 DQN's default
+    if isinstance(freq, tuple | list):
+        freq, unit = freq
+        if unit != "step":
+            raise ValueError(f"config {config.name!r} trains every {freq} {unit}s; only a "
+                             "train_freq in steps has a predictable total")
+    block = int(freq) * config.n_envs
+    return -(-int(steps) // block) * block
+
+
+class _ProgressBar(ProgressBarCallback):
+    """SB3's progress bar with the total SB3 actually trains (``trained_steps``), not the one
+    asked for (SB3's own bar ends at 5,120/5,000)."""
+
+    def __init__(self, total: int) -> None:
+        super().__init__()
+        self.total = total
+
+    def _on_training_start(self) -> None:
+        self.pbar = tqdm(total=self.total - self.model.num_timesteps)
 
 
 def _checked_count(name: str, value: Any, minimum: int) -> int:
@@ -458,9 +506,10 @@ def train(
     :param steps: environment steps, >= 1 (default the config's).
     :param out: the output folder (default a new run folder under the per-user cache,
         ``run_folder``); not with ``ship``.
-    :param progress_bar: show SB3's progress bar.
+    :param progress_bar: show SB3's progress bar (its total: ``trained_steps``, the steps SB3
+        really trains, ``steps`` rounded up to whole rollouts).
     :param ship: write into the package data over the shipped model (its card is then stale:
-        rewrite it with ``carrl card NAME``).
+        rewrite it with ``carrl card NAME --ship``).
     """
     config = get_config(name) if isinstance(name, str) else name
     seed = _checked_count("seed", config.seed if seed is None else seed, 0)
@@ -473,6 +522,8 @@ def train(
         model = build_model(config, seed, env)
         log = EpisodeLog(path=paths.log)
         callbacks: list[BaseCallback] = [log]
+        if progress_bar:
+            callbacks.append(_ProgressBar(trained_steps(config, total)))
         keep = None
         if config.select_every > 0:
             keep = KeepBest(config, config.select_every, config.select_episodes)
@@ -480,7 +531,7 @@ def train(
         start = time.perf_counter()
         with warnings.catch_warnings():  # SB3's bar is tqdm.rich, which warns it is "experimental"
             warnings.filterwarnings("ignore", message="rich is experimental")
-            model.learn(total_timesteps=total, callback=callbacks, progress_bar=progress_bar)
+            model.learn(total_timesteps=total, callback=callbacks)
         wall = time.perf_counter() - start
     finally:
         env.close()

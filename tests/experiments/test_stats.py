@@ -28,6 +28,20 @@ def _sweep(best_of: dict[str, dict[float, float]], n: int = 40, noise: float = 0
     return pd.concat(rows, ignore_index=True)
 
 
+def test_interval_text_and_summary_text_print_rates_in_percent() -> None:
+    assert stats.interval_text(0.544875, 0.5, 0.6, True, 1) == "54.5 [50.0, 60.0]"
+    assert stats.interval_text(193.25, 190.0, 196.5, False, 3) == "193.250 [190.000, 196.500]"
+    df = pd.DataFrame({"eps": [0.0, 0.0, 0.1, 0.1], "reward": [1.0, 0.0, 1.0, 1.0],
+                       "collided": [1.0, 0.0, 0.0, 0.0]})
+    summary = stats.summarize(df, by=["eps"], metrics=["reward", "collided"], n_boot=50)
+    text = stats.summary_text(summary, ["reward", "collided"], digits=2)
+    assert list(text.columns) == ["eps", "n", "reward", "collision %"]
+    assert text["collision %"].iloc[0].startswith("50.0 [") and \
+        text["reward"].iloc[1] == "1.00 [1.00, 1.00]"
+    with pytest.raises(ValueError):
+        stats.summary_text(summary, ["reached_goal"])
+
+
 def test_pearson_matches_numpy_and_treats_constant_as_zero() -> None:
     x = np.array([0.0, 0.1, 0.2, 0.3])
     y = np.array([[0.0, 0.05, 0.2, 0.2], [0.3, 0.2, 0.1, 0.0], [0.1, 0.1, 0.1, 0.1]])

@@ -205,6 +205,18 @@ def test_non_numeric_config_raises_type_error(kwargs) -> None:
         config(ca_net(), **kwargs)
 
 
+@pytest.mark.parametrize("kwargs, words", [
+    ({"eps": 0.1}, r"eps must be a sequence of radii, e\.g\. \(0\.1,\)"),
+    ({"eps": "0.1"}, "eps must be a sequence of radii"),
+    ({"seeds": 3}, "seeds must be a sequence of seeds"),
+    ({"eps_scale": 2.0}, "eps_scale must be a sequence of multipliers"),
+])
+def test_a_lone_value_where_a_sequence_belongs_says_so(kwargs, words) -> None:
+    """``eps=0.1`` used to fail with "'float' object is not iterable"."""
+    with pytest.raises(TypeError, match=words):
+        config(ca_net(), **kwargs)
+
+
 def test_mismatched_network_and_missing_model(tiny_cartpole, tmp_path) -> None:
     with pytest.raises(ValueError, match="inputs"):
         sweep(SweepConfig(tiny_cartpole, eps=(0.0,)), cache=False)

@@ -111,6 +111,18 @@ def _scale(feature: str) -> float:
     return 2.0 / (high - low)
 
 
+def _action_index(action: Any) -> int:
+    """``action`` as a meta-action index, checked as the collision-avoidance env checks its own
+    (gymnasium's ``Discrete.contains``, raised as a ``ValueError`` that lists the actions)."""
+    arr = np.asarray(action)
+    index = int(arr.reshape(-1)[0]) if arr.size == 1 and arr.dtype.kind in "iu" else -1
+    if not 0 <= index < N_ACTIONS:
+        names = ", ".join(f"{i} {name}" for i, name in enumerate(ACTIONS))
+        raise ValueError(f"action must be an integer in [0, {N_ACTIONS}) ({names}), "
+                         f"got {action!r}")
+    return index
+
+
 class HighwayDriving(gym.ObservationWrapper):
     """``BASE_ENV_ID`` with ``ENV_CONFIG``, observed as a flat float32 ``Box(25)``.
 
@@ -142,9 +154,10 @@ class HighwayDriving(gym.ObservationWrapper):
         """highway-env's step; ``info`` also gets ``collided`` and ``reached_goal`` (the names of
         the other domains: crashed, and survived to the time limit without a crash).
 
-        :param action: a meta-action index in ``[0, 5)`` (``ACTIONS``).
+        :param action: a meta-action index in ``[0, 5)`` (``ACTIONS``); anything else raises
+            ``ValueError`` (highway-env would raise ``KeyError`` for 5 and act on 2.5 or None).
         """
-        obs, reward, terminated, truncated, info = super().step(action)
+        obs, reward, terminated, truncated, info = super().step(_action_index(action))
         crashed = bool(info.get("crashed", False))
         info["collided"] = crashed
         info["reached_goal"] = bool(truncated) and not crashed

@@ -96,6 +96,17 @@ def test_observation_units_and_ranges():
             break
 
 
+@pytest.mark.parametrize("bad", [5, -1, 2.5, None, True, "1", [1, 2]])
+def test_step_refuses_what_is_not_an_action(bad):
+    """As the collision-avoidance env: a ValueError listing the actions (highway-env itself
+    raised KeyError for 5 and drove on with 2.5 or None)."""
+    env = gym.make(ENV_ID, config=SHORT)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"action must be an integer in \[0, 5\) \(0 LANE_LEFT"):
+        env.step(bad)
+    assert env.step(np.int64(1))[0].shape == (25,)  # numpy integers, as SB3 passes them
+
+
 def test_env_is_seeded():
     env = gym.make(ENV_ID, config=SHORT)
     runs = []
