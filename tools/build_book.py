@@ -35,6 +35,7 @@ from pathlib import Path
 import jupytext
 import nbformat
 import papermill
+from traitlets.config import Config
 
 from carrl.io import atomic_write, atomic_write_text
 
@@ -52,7 +53,9 @@ RESERVED = {"mode": "--mode", "out_dir": "--out"}
 # a line), so a failed or changed run can remove what is no longer true.
 MANIFESTS = ".outputs"
 STAGED_BOOK = "_book"  # the book's copy inside an output folder other than book/_generated
-PACKAGE_LINK = "carrl"  # beside it, a link to the package: the method page includes its code
+# Beside it, links to what the book's pages include from outside book/: the package (the method
+# page shows its code) and CITATION.cff (shown on the intro page).
+OUTSIDE_BOOK = ("carrl", "CITATION.cff")
 
 # Tool state stays out of $HOME (the Makefile exports the same; this covers direct calls and tests).
 _CACHE = ROOT / ".cache"
@@ -85,6 +88,18 @@ class NotebookFailed(RuntimeError):
         where = f"; partial output in {failed}" if failed else ""
         super().__init__(f"{source.name} failed: {type(cause).__name__}{where}")
         self.source, self.failed = source, failed
+
+
+def kernel_config(socket_dir: Path) -> Config:
+    """The kernel talks to papermill over local IPC sockets in ``socket_dir``, not TCP on
+    localhost: ipykernel warns on every start that TCP is unencrypted ("[IPKernelApp] WARNING |
+    Kernel is running over TCP without encryption"), and IPC is the remedy it names. A fresh
+    short folder per run: socket paths must stay under ~100 characters, and parallel runs (the
+    test suite's workers) must not share them.
+
+    :param socket_dir: an empty folder for this kernel's sockets.
+    """
+    return Config({"KernelManager": {"transport": "ipc", "ip": str(socket_dir / "kernel")}})
 
 
 def quiet_environment() -> None:
@@ -238,7 +253,7 @@ def _files(folder: Path) -> dict[Path, int]:
     found = {}
     for path in folder.rglob("*"):
         relative = path.relative_to(folder)
-        if relative.parts[0] in (STAGED_BOOK, PACKAGE_LINK) or \
+        if relative.parts[0] in (STAGED_BOOK, *OUTSIDE_BOOK) or \
                 any(p.startswith(".") for p in relative.parts):
             continue
         if path.is_file():
@@ -306,7 +321,8 @@ def execute(
     stem = source.stem
     (out_dir / f"{stem}.failed.ipynb").unlink(missing_ok=True)  # where older versions left it
     before = _files(out_dir)
-    with tempfile.TemporaryDirectory(dir=out_dir, prefix=".exec-") as tmp:
+    with tempfile.TemporaryDirectory(dir=out_dir, prefix=".exec-") as tmp, \
+            tempfile.TemporaryDirectory(prefix="carrl-kernel-") as sockets:
         converted = Path(tmp) / "input.ipynb"
         executed = Path(tmp) / "output.ipynb"
         nbformat.write(notebook, converted)
@@ -319,6 +335,7 @@ def execute(
                 cwd=str(ROOT),
                 progress_bar=False,
                 execution_timeout=timeout_s,
+                config=kernel_config(Path(sockets)),
             )
         except BaseException as error:
             touched = {path for path, mtime in _files(out_dir).items() if before.get(path) != mtime}
@@ -348,6 +365,45 @@ def _shown(path: Path) -> str:
         return str(path)
 
 
+def non_defaults(source: Path, parameters: dict[str, object]) -> dict[str, object]:
+    """The entries of ``parameters`` whose value differs from ``source``'s declared default."""
+    declared = declared_parameters(source)
+    return {name: value for name, value in parameters.items()
+            if parse_value(declared[name]["default"]) != value}
+
+
+def page_mode(page: Path) -> str | None:
+    """The ``mode`` an executed page was run in (papermill records its parameters)."""
+    try:
+        parameters = nbformat.read(page, as_version=4).metadata.get("papermill", {})
+    except (OSError, ValueError):
+        return None
+    return parameters.get("parameters", {}).get("mode")
+
+
+def check_the_book_stays_whole(sources: list[Path], parameters: dict[str, object], mode: str,
+                               only: bool) -> None:
+    """Refuse a run into the book's own pages that would leave them inconsistent: parameters
+    other than the notebooks' defaults (the page text describes the defaults), or, with
+    ``--only``, a mode other than that of the book's other pages. Both go to ``--out DIR``."""
+    for source in sources:
+        changed = non_defaults(source, parameters)
+        if changed:
+            shown = " ".join(f"-p {k} {v!r}" for k, v in changed.items())
+            raise ValueError(f"{shown} differs from {source.stem}'s default; the book's own pages "
+                             "are the defaults' (book/_generated): give --out DIR for this run "
+                             "(e.g. --out /tmp/mine), its HTML goes to DIR/_book/_build/html")
+    if not only:
+        return
+    current = {source.stem for source in sources}
+    others = {page_mode(page) for page in GENERATED.glob("*.ipynb")
+              if page.name.split(".")[0] not in current} - {None}
+    if others and others != {mode}:
+        raise ValueError(f"the book's other pages are in {'/'.join(sorted(others))} mode; a "
+                         f"{mode}-mode --only run would mix modes in the book: give --out DIR, "
+                         f"or --mode {sorted(others)[0]}, or run every notebook")
+
+
 def missing_pages(out_dir: Path) -> list[str]:
     """The notebooks without an executed page in ``out_dir`` (the book links to every page)."""
     return [s.stem for s in notebook_sources() if not (out_dir / f"{s.stem}.ipynb").is_file()]
@@ -356,7 +412,10 @@ def missing_pages(out_dir: Path) -> list[str]:
 def stage_book(out_dir: Path) -> Path:
     """The book's sources to build for ``out_dir``: ``book/`` itself for ``book/_generated``,
     else a copy of ``book/`` in ``out_dir/_book`` whose ``_generated`` holds ``out_dir``'s pages
-    and files (a copy, not a link: Sphinx would walk a link back into ``out_dir`` forever)."""
+    and files (a copy, not a link: Sphinx would walk a link back into ``out_dir`` forever).
+
+    A notebook without a page in ``out_dir`` (a run with ``--only``) gets a short placeholder
+    page saying so, so that the HTML book builds around the pages that were run."""
     if out_dir == GENERATED.resolve():
         return BOOK
     staged = out_dir / STAGED_BOOK
@@ -366,12 +425,25 @@ def stage_book(out_dir: Path) -> Path:
         out_dir, staged / "_generated",
         ignore=lambda folder, names: [n for n in names if n.startswith(".") or
                                       (Path(folder) == out_dir
-                                       and n in (STAGED_BOOK, PACKAGE_LINK))],
+                                       and n in (STAGED_BOOK, *OUTSIDE_BOOK))],
     )
-    package = out_dir / PACKAGE_LINK
-    if not package.exists():
-        package.symlink_to(ROOT / "carrl", target_is_directory=True)
+    for stem in missing_pages(out_dir):
+        source = next(s for s in notebook_sources() if s.stem == stem)
+        (staged / "_generated" / f"{stem}.md").write_text(placeholder_page(source))
+    for name in OUTSIDE_BOOK:
+        link = out_dir / name
+        if not link.exists():
+            link.symlink_to(ROOT / name, target_is_directory=(ROOT / name).is_dir())
     return staged
+
+
+def placeholder_page(source: Path) -> str:
+    """The page standing in for notebook ``source`` in a book built from other notebooks only:
+    its title and why it is empty."""
+    title = next((line.lstrip("# ").strip() for line in source.read_text().splitlines()
+                  if line.startswith("# # ")), source.stem)
+    return (f"# {title}\n\nNot run for this book: it was built with `--only` from other "
+            f"notebooks. `make book` builds every page (`book/_build/html/`).\n")
 
 
 def build_book(source: Path = BOOK) -> Path:
@@ -413,6 +485,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         sources = notebook_sources(args.only)
         check_parameters(sources, parameters)
+        if out_dir == GENERATED.resolve():
+            check_the_book_stays_whole(sources, parameters, args.mode, args.only is not None)
     except (ValueError, TypeError) as error:
         parser.error(str(error))
     if args.only is None:  # a renamed or deleted notebook must not linger in the book
@@ -437,7 +511,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.no_book:
         return 0
     missing = missing_pages(out_dir)
-    if missing:
+    if missing and out_dir == GENERATED.resolve():
         print(f"[build_book] no HTML book: {out_dir} has no page for {', '.join(missing)} "
               "(the book links every page; run without --only once)", flush=True)
         return 0

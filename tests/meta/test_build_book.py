@@ -95,16 +95,17 @@ def test_a_rerun_removes_the_outputs_it_no_longer_writes(tiny: Path, tmp_path: P
 def test_the_build_fails_and_publishes_nothing_after_a_failure(
     layout: dict[str, Path], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    generated = layout["generated"]
-    generated.mkdir()
-    (generated / "01_tiny.failed.ipynb").write_text("{}")  # left by an older build
-    assert build_book.main(["--mode", "smoke", "-p", "fail", "True", "--only", "01_tiny"]) == 1
-    assert not list(generated.glob("*.ipynb")) and layout["built"] == []
+    out = layout["generated"].parent.parent / "mine"  # parameters other than the defaults
+    out.mkdir()
+    (out / "01_tiny.failed.ipynb").write_text("{}")  # left by an older build
+    argv = ["--mode", "smoke", "--only", "01_tiny", "--out", str(out)]
+    assert build_book.main([*argv, "-p", "fail", "True"]) == 1
+    assert not list(out.glob("*.ipynb")) and layout["built"] == []
     assert (layout["failed"] / "01_tiny.failed.ipynb").is_file()
     # A later build without the failure publishes the page, and the book gets built.
-    assert build_book.main(["--mode", "smoke", "--only", "01_tiny"]) == 0
-    assert [p.name for p in generated.glob("*.ipynb")] == ["01_tiny.ipynb"]
-    assert layout["built"] == [layout["book"]]
+    assert build_book.main(argv) == 0
+    assert [p.name for p in out.glob("*.ipynb")] == ["01_tiny.ipynb"]
+    assert layout["built"] == [out / "_book"]
 
 
 def test_the_book_refuses_failed_notebooks_in_its_sources(tmp_path: Path) -> None:
@@ -132,6 +133,64 @@ def test_parameters_are_checked_before_anything_runs(
             build_book.main(argv)
         assert caught.value.code == 2
         assert message in capsys.readouterr().err
+
+
+def test_parameters_other_than_the_defaults_never_replace_the_book_s_pages(
+    layout: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """`make book ARGS="--only 05_trajectories -p sigma 0.5"` once replaced the book's page 05
+    with a sigma = 0.5 page whose text still described the default."""
+    ran: list[tuple[Path, Path]] = []
+    monkeypatch.setattr(build_book, "execute",
+                        lambda source, out, *a, **k: ran.append((source, out)))
+    with pytest.raises(SystemExit) as caught:
+        build_book.main(["-p", "scale", "2.0", "--only", "01_tiny"])
+    assert caught.value.code == 2 and ran == []
+    err = capsys.readouterr().err
+    assert "-p scale 2.0 differs from 01_tiny's default" in err and "give --out DIR" in err
+    assert build_book.main(["-p", "scale", "1.0", "--only", "01_tiny", "--no-book"]) == 0
+    mine = tmp_path / "mine"
+    assert build_book.main(["-p", "scale", "2.0", "--out", str(mine), "--no-book"]) == 0
+    assert [out for _, out in ran] == [layout["generated"].resolve(), mine.resolve()]
+
+
+def test_an_only_run_does_not_mix_modes_in_the_book(
+    layout: dict[str, Path], monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (layout["notebooks"] / "02_tiny.py").write_text(TINY)
+    generated = layout["generated"]
+    build_book.execute(layout["notebooks"] / "02_tiny.py", generated, "full")  # the book's page
+    assert build_book.page_mode(generated / "02_tiny.ipynb") == "full"
+    monkeypatch.setattr(build_book, "execute", lambda *a, **k: None)
+    with pytest.raises(SystemExit):
+        build_book.main(["--mode", "smoke", "--only", "01_tiny"])
+    assert "the book's other pages are in full mode" in capsys.readouterr().err
+    assert build_book.main(["--mode", "full", "--only", "01_tiny", "--no-book"]) == 0
+
+
+def test_a_partial_book_gets_placeholders_for_the_pages_not_run(
+    layout: dict[str, Path], tmp_path: Path
+) -> None:
+    (layout["notebooks"] / "02_tiny.py").write_text(TINY.replace("A tiny", "Another tiny"))
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "01_tiny.ipynb").write_text("{}")
+    staged = build_book.stage_book(out)
+    placeholder = (staged / "_generated" / "02_tiny.md").read_text()
+    assert placeholder.startswith("# Another tiny notebook\n") and "--only" in placeholder
+    assert not (staged / "_generated" / "01_tiny.md").exists()
+    assert (out / "CITATION.cff").resolve() == (ROOT / "CITATION.cff").resolve()  # intro's
+
+
+def test_the_kernel_does_not_warn_about_tcp(
+    tiny: Path, tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """ipykernel warned on every start that TCP is unencrypted; the build uses IPC."""
+    build_book.execute(tiny, tmp_path / "out", "smoke")
+    captured = capfd.readouterr()
+    assert "without encryption" not in captured.out + captured.err
+    assert (tmp_path / "out" / "01_tiny.ipynb").is_file()
 
 
 def test_values_are_python_literals_or_else_strings() -> None:
