@@ -16,8 +16,8 @@ export JUPYTER_DATA_DIR   := $(CACHE)/jupyter/data
 export JUPYTER_RUNTIME_DIR:= $(CACHE)/jupyter/runtime
 export SB3_LOGDIR         := $(CACHE)/sb3
 export PYDEVD_DISABLE_FILE_VALIDATION := 1
-# carrl's own caches and training runs (the package's default is the per-user cache folder).
-export CARRL_CACHE_DIR    ?= $(CACHE)/carrl
+# carrl's own caches and training runs are not set here: they go to the per-user cache folder
+# (carrl.io.cache_dir; $CARRL_CACHE_DIR if set), the same for make, tools/ and the carrl command.
 # Small matrices everywhere: one BLAS thread each (a second only spins; on a busy 2-core machine
 # multi-threaded OpenBLAS made GA3C-CADRL's forward pass 300x slower, measured).
 export OPENBLAS_NUM_THREADS ?= 1
@@ -71,8 +71,8 @@ book: $(STAMP)
 # Kept for older instructions (`make figures FULL=1`): the same as make book.
 figures: book
 
-# Train both models with their configs' seeds into new run folders under $(CARRL_CACHE_DIR)/runs
-# (<name>-seed<S>-<time>); the shipped models are not touched. `make train STEPS=2000` is a
+# Train both models with their configs' seeds into new run folders under runs/ in the per-user
+# cache (<name>-seed<S>-<time>); the shipped models are not touched. `make train STEPS=2000` is a
 # smoke run; TRAIN_OUT=DIR writes into DIR instead. `make ship` replaces the shipped models.
 STEPS     ?=
 TRAIN_OUT ?=
