@@ -46,6 +46,7 @@ from carrl.policy import CARRLPolicy
 from carrl.study.results import study_position
 from carrl.threats.perturbations import UniformNoise
 from carrl.training.cards import (
+    CARDS,
     card_config,
     check_benchmark,
     copy_of_shipped,
@@ -301,7 +302,8 @@ def _sweep(args: argparse.Namespace) -> None:
     if out is not None:
         _write_rows(df, out)
     summary = summarize(df, by=["perturbation", "magnitude", "eps"], metrics=SUMMARY_METRICS)
-    print(summary_text(summary, SUMMARY_METRICS).to_string(index=False))
+    digits = next((spec.digits for spec in CARDS.values() if spec.domain == domain), 3)
+    print(summary_text(summary, SUMMARY_METRICS, digits).to_string(index=False))
     print("means with 95 % bootstrap intervals; rates in %")
     if out is not None:
         print(f"{len(df)} episodes -> {out}")

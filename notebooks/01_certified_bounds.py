@@ -225,4 +225,7 @@ record = write_record(out_dir, "01_certified_bounds", {
     "carrl_action": carrl_action,
     "true_in_box": bool(np.all(np.abs(true_obs - obs) <= radius + 1e-5)),
 })
-display(Markdown(f"Key numbers of this page: `{record.name}` (in `{record.parent}`)."))
+
+# %% [markdown]
+# Key numbers of this page, as the test suite checks them (JSON):
+# {download}`01_certified_bounds.json <records/01_certified_bounds.json>`.

@@ -140,3 +140,7 @@ record = write_record(out_dir, "02_training", {
                          "collided": float(log["collided"].mean())}
                   for name, log in final.items()},
 })
+
+# %% [markdown]
+# Key numbers of this page, as the test suite checks them (JSON):
+# {download}`02_training.json <records/02_training.json>`.

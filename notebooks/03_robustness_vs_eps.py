@@ -316,4 +316,7 @@ record = write_record(out_dir, "03_robustness_vs_eps", {
     "claims_without_blocked": [c.verdict for c in claims_nb],
     "paper_column": paper_column,
 }, claims)
-display(Markdown(f"Key numbers of this page: `{record.name}` (in `{record.parent}`)."))
+
+# %% [markdown]
+# Key numbers of this page, as the test suite checks them (JSON):
+# {download}`03_robustness_vs_eps.json <records/03_robustness_vs_eps.json>`.

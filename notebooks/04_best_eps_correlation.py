@@ -122,4 +122,7 @@ record = write_record(out_dir, "04_best_eps_correlation", {
     "claims_without_blocked": [c.verdict for c in claims_nb],
     "paper_column": paper_column,
 }, claims)
-display(Markdown(f"Key numbers of this page: `{record.name}` (in `{record.parent}`)."))
+
+# %% [markdown]
+# Key numbers of this page, as the test suite checks them (JSON):
+# {download}`04_best_eps_correlation.json <records/04_best_eps_correlation.json>`.

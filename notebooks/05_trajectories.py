@@ -187,7 +187,8 @@ canonical6 = pd.DataFrame({
     "steps": runs6.steps,
     "time to goal (s)": np.where(runs6.reached_goal, runs6.steps * DT, np.nan),
 }).set_index("ε (m)")
-display(canonical6.round(3).fillna({"time to goal (s)": "never"}))
+display(canonical6.round(3).astype({"time to goal (s)": object})  # a float column gets no text
+        .fillna({"time to goal (s)": "never"}))
 
 # %% [markdown]
 # ## Fig. 6 over the family of swaps
@@ -226,7 +227,7 @@ fig
 
 # %%
 display(summary6.drop(columns=["perturbation", "magnitude"]).set_index("eps").round(3)
-        .fillna({"time_to_goal_mean": "never"}))
+        .astype({"time_to_goal_mean": object}).fillna({"time_to_goal_mean": "never"}))
 
 
 # %% [markdown]
@@ -335,4 +336,7 @@ record = write_record(out_dir, "05_trajectories", {
     "recordings": [p.name for p in written],
     "paper_column": paper_column,
 }, claims)
-display(Markdown(f"Key numbers of this page: `{record.name}` (in `{record.parent}`)."))
+
+# %% [markdown]
+# Key numbers of this page, as the test suite checks them (JSON):
+# {download}`05_trajectories.json <records/05_trajectories.json>`.

@@ -371,4 +371,7 @@ record = write_record(out_dir, "06_cartpole", {
     "correlations": correlations.replace({np.nan: None}),
     "carrl_without_noise": free.reset_index().rename(columns=str),
 }, claims)
-display(Markdown(f"Key numbers of this page: `{record.name}` (in `{record.parent}`)."))
+
+# %% [markdown]
+# Key numbers of this page, as the test suite checks them (JSON):
+# {download}`06_cartpole.json <records/06_cartpole.json>`.

@@ -180,6 +180,10 @@ display(Markdown(
     f"**{decision_ratio:.1f}x** a nominal forward pass (paper: ~20x). At batch 1024, a "
     f"certified decision costs **{1e3 * ms['CARRL decision (predict)', 1024] / 1024:.1f} us** "
     "per observation."))
-write_record(out_dir, "07_runtime", {
+record = write_record(out_dir, "07_runtime", {
     "timings": timings, "pass_ratio": pass_ratio, "decision_ratio": decision_ratio,
     "queries_ratio": queries_ratio}, claims)
+
+# %% [markdown]
+# Key numbers of this page, as the test suite checks them (JSON):
+# {download}`07_runtime.json <records/07_runtime.json>`.

@@ -152,7 +152,11 @@ display(Markdown(
     f"looser in **{looser}** (ours). The exact program costs "
     f"**{cost['exact (MILP)'] / cost[METHODS['fast-lin']]:.0f}x** Fast-Lin's time per state "
     "(minimum and maximum): fine for measuring, far too slow to act on every step."))
-write_record(out_dir, "08_tightness", {
+record = write_record(out_dir, "08_tightness", {
     "summary": summary.fillna(-1.0), "fast_lin_median_relative_gap": median.mean,
     "crown_tighter": tighter, "crown_looser": looser, "n_cases": len(crown),
     "ms_per_state": cost.to_dict(), "worst_gap": worst}, claims)
+
+# %% [markdown]
+# Key numbers of this page, as the test suite checks them (JSON):
+# {download}`08_tightness.json <records/08_tightness.json>`.

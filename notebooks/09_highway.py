@@ -254,5 +254,8 @@ key_numbers = {
 write_record(out_dir, "09_highway", key_numbers)
 display(Markdown(
     f"Nominal DQN: crash rate {pct(nominal_point)} %, mean speed "
-    f"{nominal_point['speed_mean']:.1f} m/s, reward {nominal_point['reward_mean']:.1f}. "
-    f"Key numbers written to `records/09_highway.json`."))
+    f"{nominal_point['speed_mean']:.1f} m/s, reward {nominal_point['reward_mean']:.1f}."))
+
+# %% [markdown]
+# Key numbers of this page, as the test suite checks them (JSON):
+# {download}`09_highway.json <records/09_highway.json>`.

@@ -298,7 +298,7 @@ def test_sweep_writes_the_rows_sweep_returns(
     pd.testing.assert_frame_equal(pd.read_csv(out), expected, check_dtype=False)
     summary = summarize(expected, by=["perturbation", "magnitude", "eps"],
                         metrics=cli.SUMMARY_METRICS)
-    assert summary_text(summary, cli.SUMMARY_METRICS).to_string(index=False) in printed
+    assert summary_text(summary, cli.SUMMARY_METRICS, 1).to_string(index=False) in printed
     rate = summary["collided_mean"].iloc[-1]
     goal, collision = re.findall(r"(\d+\.\d) \[\d+\.\d, \d+\.\d\]", printed.splitlines()[-3])[-2:]
     assert float(collision) == pytest.approx(100 * rate, abs=0.05)  # in %, like the cards

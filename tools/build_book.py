@@ -8,6 +8,11 @@ notebooks live in git as jupytext percent-format ``.py`` files; this script conv
 (cwd = the repository root, the venv's ``python3`` kernel) into the output folder and builds the
 HTML book from it.
 
+The book's own pages (``book/_generated``) are always those of the notebooks' default
+parameters, in one mode: other parameters, or an ``--only`` run in another mode than the other
+pages, must go to ``--out DIR``, where an HTML book of the pages run is built too (the others are
+placeholders saying so).
+
 A failing notebook fails the build (exit status 1): its partial output goes to
 ``build/failed-notebooks/`` (outside the book, so it can never be published as a chapter), and the
 page and files it had produced before are removed, so no stale result stays beside the error.
