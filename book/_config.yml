@@ -1,5 +1,5 @@
 title: "CARRL: Certified Adversarial Robustness for Deep RL"
-author: The carrl developers
+author: The carrl authors
 copyright: "2026"
 only_build_toc_files: true
 execute:
