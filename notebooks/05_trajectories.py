@@ -190,8 +190,9 @@ canonical6 = pd.DataFrame({
     "steps": runs6.steps,
     "time to goal (s)": np.where(runs6.reached_goal, runs6.steps * DT, np.nan),
 }).set_index("ε (m)")
-display(table(canonical6, index=True))
-display(Markdown("– in *time to goal*: the agent never reaches its goal."))
+display(table(canonical6.assign(**{"time to goal (s)": [
+    f"{t:.1f}" if np.isfinite(t) else "never" for t in canonical6["time to goal (s)"]]}),
+    index=True))
 
 # %% [markdown]
 # ## Fig. 6 over the family of swaps
@@ -232,8 +233,9 @@ fig
 shown6 = interval_table(summary6.rename(columns={"eps": "ε (m)"}), ["ε (m)"],
                         ["closest_gap", "reached_goal", "collided"],
                         {"closest_gap": ("closest surface gap (m)", 1.0)})
-shown6["mean time to goal, when reached (s)"] = summary6["time_to_goal_mean"].to_numpy()
-display(table(shown6, digits={"ε (m)": 2, "mean time to goal, when reached (s)": 1}))
+shown6["mean time to goal, when reached (s)"] = [
+    f"{t:.1f}" if np.isfinite(t) else "never" for t in summary6["time_to_goal_mean"]]
+display(table(shown6, digits={"ε (m)": 2}))
 
 
 # %% [markdown]
@@ -342,4 +344,7 @@ record = write_record(out_dir, "05_trajectories", {
     "recordings": [p.name for p in written],
     "paper_column": paper_column,
 }, claims)
-display(Markdown(f"Key numbers of this page: `{record.name}` (in `{record.parent}`)."))
+
+# %% [markdown]
+# Key numbers of this page, as the test suite checks them (JSON):
+# {download}`05_trajectories.json <records/05_trajectories.json>`.

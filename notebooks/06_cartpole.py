@@ -104,7 +104,7 @@ model_file = shipped("cartpole").files().model
 if weights_digest(load_model("cartpole")) != results.network_record(SHIPPED)["weights_sha256"]:
     raise ValueError(f"the shipped model {model_file} is not the study's selected network "
                      f"(seed {SHIPPED}); ship it with `python -m carrl.study ship --run-dir RUN "
-                     "--to carrl/data/models --force` and `carrl card cartpole`")
+                     "--to carrl/data/models --force` and `carrl card cartpole --ship`")
 if config.seed != SHIPPED:
     raise ValueError(f"CONFIGS['cartpole'].seed is {config.seed}, the selection says {SHIPPED}")
 table_check = check_table(results)
@@ -389,4 +389,7 @@ record = write_record(out_dir, "06_cartpole", {
     "correlations": correlations.replace({np.nan: None}),
     "carrl_without_noise": free.reset_index().rename(columns=str),
 }, claims)
-display(Markdown(f"Key numbers of this page: `{record.name}` (in `{record.parent}`)."))
+
+# %% [markdown]
+# Key numbers of this page, as the test suite checks them (JSON):
+# {download}`06_cartpole.json <records/06_cartpole.json>`.
