@@ -353,7 +353,7 @@ def render_card(card: Mapping[str, Any], spec: CardSpec) -> str:
         f"carrl train {config['name']}           # a run into the user cache"
         + ("" if spec.ship != "make ship" else " (make train)"),
         f"carrl train {config['name']} --ship    # retrain over the shipped model ({spec.ship})",
-        f"carrl card {config['name']}            # re-evaluates and rewrites this card",
+        f"carrl card {config['name']} --ship     # re-evaluates and rewrites this card",
         "```",
         "",
     ]
