@@ -183,9 +183,49 @@ display(Markdown(
     f"**{decision_ratio:.1f}x** a nominal forward pass (paper: ~20x). At batch 1024, a "
     f"certified decision costs **{1e3 * ms['CARRL decision (predict)', 1024] / 1024:.1f} us** "
     "per observation."))
+
+# %% [markdown]
+# ## Larger networks
+#
+# The paper (Sec. 5.1): the runtime "should remain low for larger networks, as [Weng et al.
+# 2018] shows that the runtime scales linearly with the network size". We time one CARRL
+# decision (Fast-Lin, all 11 actions, batch 1, the same ball) on networks of the same inputs and
+# outputs with two hidden layers of 64 to 1024 neurons (random weights: the cost does not depend
+# on them beyond which neurons are undecided), and fit `time ∝ size^k` in log-log over the
+# number of weights. Rule: `k` at most 1.2 (linear, with 0.2 for timing noise on a shared CPU):
+# reproduced; at most 2: partly (polynomial); more: not reproduced.
+
+# %%
+WIDTHS = {"smoke": (64, 256), "quick": (64, 128, 256, 512), "full": (64, 128, 256, 512, 1024)}[
+    mode]
+size_repeats = {"smoke": 3, "quick": 20, "full": 50}[mode]
+obs1 = observations[:1]
+size_rows = []
+for width in WIDTHS:
+    with torch.random.fork_rng():
+        torch.manual_seed(width)
+        wide = torch.nn.Sequential(torch.nn.Linear(obs1.shape[1], width), torch.nn.ReLU(),
+                                   torch.nn.Linear(width, width), torch.nn.ReLU(),
+                                   torch.nn.Linear(width, 11))
+    decide = CARRLPolicy(wide, eps, sensor=SENSED_POSITION, method="fast-lin")
+    weights = sum(p.numel() for p in wide.parameters() if p.ndim == 2)
+    size_rows.append({"hidden layers": f"{width} x {width}", "weights": weights,
+                      "ms per decision": median_ms(lambda d=decide: d.predict(obs1), size_repeats)})
+sizes = pd.DataFrame(size_rows)
+exponent = float(np.polyfit(np.log(sizes["weights"]), np.log(sizes["ms per decision"]), 1)[0])
+display(table(sizes, digits={"ms per decision": 3}))
+claims.append(Claim.judged(
+    "Sec. 5.1 runtime", "should remain low for larger networks, as [Weng et al. 2018] shows "
+    "that the runtime scales linearly with the network size",
+    f"time ∝ weights^{exponent:.2f} from {sizes['weights'].iloc[0]:,} to "
+    f"{sizes['weights'].iloc[-1]:,} weights", at_most(Estimate.exact(exponent), 1.2, 2.0),
+    "the exponent k of a CARRL decision's time against the number of weights"))
+display(Markdown(claims_markdown(claims[-1:])))
+
+# %%
 record = write_record(out_dir, "07_runtime", {
     "timings": timings, "pass_ratio": pass_ratio, "decision_ratio": decision_ratio,
-    "queries_ratio": queries_ratio}, claims)
+    "queries_ratio": queries_ratio, "sizes": sizes, "size_exponent": exponent}, claims)
 
 # %% [markdown]
 # Key numbers of this page, as the test suite checks them (JSON):

@@ -257,7 +257,12 @@ def check_07(numbers: dict, claims: list[dict], out: Path) -> None:
     for batch in (1, 1024):  # bounds cost more than the nominal pass they bound
         assert ms["Fast-Lin, all actions (paper's bounds)", batch] > ms["nominal forward", batch]
     assert numbers["queries_ratio"] > 1  # one pass over all actions beats 11 queries
-    _check_claims(claims, 3)
+    sizes = numbers["sizes"]  # larger networks: more weights, and the fit made from them
+    weights = [row["weights"] for row in sizes]
+    assert len(weights) >= 2 and weights == sorted(set(weights))
+    assert all(row["ms per decision"] > 0 for row in sizes)
+    assert math.isfinite(numbers["size_exponent"])
+    _check_claims(claims, 4)
 
 
 def check_08(numbers: dict, claims: list[dict], out: Path) -> None:
