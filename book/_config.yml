@@ -21,6 +21,7 @@ sphinx:
     no_figure_numbers: _ext  # numfig below, kept against sphinx_jupyterbook_latex
     single_scripts: _ext  # sphinx-thebe's inline script once per page (else a SyntaxError)
   config:
+    nb_render_markdown_format: myst  # Markdown outputs as MyST: their tables and roles render
     html_static_path: ["_static"]
     html_css_files: ["carrl.css"]  # wider article, tables that scroll, figures that zoom
     html_js_files: ["carrl.js"]  # figures open at full size when clicked

@@ -56,15 +56,16 @@ def table(frame: pd.DataFrame, labels: Mapping[str, str] | None = None,
 
     :param frame: the table; its columns are renamed by ``labels`` (others are kept as named)
     :param labels: column name -> heading a reader understands, e.g. ``{"ci_lo": "95% CI low"}``
-    :param digits: decimals shown for float columns: one number for all, or per column (by the
-        shown heading; columns not named get 3)
+    :param digits: decimals shown for float columns (and float index levels): one number for
+        all, or per column or index level (by the shown heading; those not named get 3)
     :param index: keep the row index (only where it is a meaningful label, not 0, 1, 2, ...)
     """
     if not isinstance(frame, pd.DataFrame):
         raise TypeError(f"table needs a pandas DataFrame, got {type(frame).__name__}")
     shown = frame.rename(columns=dict(labels or {}))
     per_column = dict(digits) if isinstance(digits, Mapping) else {}
-    unknown = sorted(set(per_column) - {str(c) for c in shown.columns})
+    levels = [str(n) for n in shown.index.names if n is not None] if index else []
+    unknown = sorted(set(per_column) - {str(c) for c in shown.columns} - set(levels))
     if unknown:
         raise ValueError(f"digits names column(s) {unknown} that the table does not have; "
                          f"it has {[str(c) for c in shown.columns]}")
@@ -76,7 +77,14 @@ def table(frame: pd.DataFrame, labels: Mapping[str, str] | None = None,
         if pd.api.types.is_float_dtype(shown[column]):
             styler = styler.format(precision=per_column.get(str(column), default),
                                    subset=[column], na_rep="–")
-    return styler if index else styler.hide(axis="index")
+    if not index:
+        return styler.hide(axis="index")
+    for level, name in enumerate(shown.index.names):
+        values = shown.index.get_level_values(level)
+        if pd.api.types.is_float_dtype(values):
+            styler = styler.format_index(precision=per_column.get(str(name), default), axis=0,
+                                         level=level)
+    return styler
 
 
 def interval_table(summary: pd.DataFrame, by: Sequence[str], metrics: Sequence[str],

@@ -124,6 +124,8 @@ def test_table_digits_per_column():
     assert "0.988" in html  # columns not named keep 3 decimals
     with pytest.raises(ValueError, match="does not have"):
         figures.table(frame, digits={"epsilon": 2})
+    indexed = figures.table(frame.set_index("eps"), digits={"eps": 2}, index=True).to_html()
+    assert ">0.05<" in indexed and "0.050000" not in indexed  # float index levels too
     with pytest.raises(ValueError, match="digits"):
         figures.table(frame, digits={"eps": -1})
 

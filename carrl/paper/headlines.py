@@ -49,11 +49,15 @@ def headlines_markdown(records: str | os.PathLike[str]) -> str:
         if set(verdicts) - set(VERDICTS):
             raise ValueError(f"{path} has unknown verdicts {sorted(set(verdicts) - set(VERDICTS))}")
         first = claims[0]
+        mode = (record.get("numbers") or {}).get("mode", "full")
+        caveat = "" if mode == "full" else (
+            f" ({mode} mode: too few episodes to judge; `make book` runs the paper's protocol)")
+        counts = ("" if len(claims) == 1 else
+                  f" All {len(claims)} claims of the page: {verdict_counts(verdicts)}.")
         lines.append(
             f"- {{doc}}`{first['figure']} <_generated/{path.stem}>`: the paper: "
             f"\u201c{_shorten(first['paper'])}\u201d; ours: {_shorten(first['ours'])}; "
-            f"**{first['verdict']}**. All {len(claims)} claims of the page: "
-            f"{verdict_counts(verdicts)}.")
+            f"**{first['verdict']}**{caveat}.{counts}")
     if not lines:
         raise ValueError(f"no record in {folder} has claims")
     return "\n".join(lines) + "\n"

@@ -24,12 +24,16 @@ def test_headlines_one_line_per_page_from_its_first_claim(tmp_path: Path) -> Non
     assert "ours: 5 % vs 8 %; **partly**" in lines[0]
     assert "[...]" in lines[0] and lines[0].count("word") == 30
     assert "**1 reproduced**, **1 partly**, **0 not reproduced**" in lines[0]
-    assert "**not reproduced**" in lines[1]
+    assert lines[1].endswith("**not reproduced**.")  # one claim: no counts
+    assert "mode" not in lines[0]
     # the verdict moves with the record
     faster = Claim("Sec. 5.1", "~2 ms", "1.5x", "r", "reproduced")
     write_record(tmp_path, "07_runtime", {}, [faster])
+    write_record(tmp_path, "08_smoke", {"mode": "smoke"}, [faster])
     path = write_headlines(tmp_path)
-    assert path == tmp_path / HEADLINES_FILE and "1.5x; **reproduced**" in path.read_text()
+    text = path.read_text()
+    assert path == tmp_path / HEADLINES_FILE and "1.5x; **reproduced**." in text
+    assert "**reproduced** (smoke mode: too few episodes to judge" in text
 
 
 def test_headlines_refuse_what_is_not_a_page_record(tmp_path: Path) -> None:
