@@ -429,7 +429,7 @@ def claims_markdown(claims: Sequence[Claim], paper_column: str = "paper",
     lines = [f"**Verdicts**: {verdict_counts(list(table['verdict']))}."]
     for heading, values in extra.items():
         if set(values) <= set(VERDICTS):  # a column of verdicts: counted too
-            lines.append(f"{heading}: {verdict_counts(list(values))}.")
+            lines.append(f"{heading[:1].upper()}{heading[1:]}: {verdict_counts(list(values))}.")
     rows = list(claims)
     start = 0
     while start < len(rows):

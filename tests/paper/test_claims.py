@@ -253,7 +253,7 @@ def test_claims_markdown_quotes_once_and_counts_first() -> None:
     lines = text.splitlines()
     assert lines[0] == ("**Verdicts**: **1 reproduced**, **2 partly**, "
                         "**1 not reproduced**.")
-    assert lines[1] == ("without blocked: **0 reproduced**, **4 partly**, "
+    assert lines[1] == ("Without blocked: **0 reproduced**, **4 partly**, "
                         "**0 not reproduced**.")
     assert text.count(quote) == 1 and text.count("collisions: below eps 0") == 1
     assert "reward \\| rises" in text  # a | inside a cell would split it
