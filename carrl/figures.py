@@ -92,7 +92,7 @@ def interval_table(summary: pd.DataFrame, by: Sequence[str], metrics: Sequence[s
     """Each metric of a ``summarize`` table as two readable columns: the mean and its interval.
 
     Rates become percentages with one decimal (``METRIC_LABELS``), other metrics keep three
-    significant decimals; the interval is text ``[lo, hi]`` in the same unit. Why: the
+    decimals; the interval is text ``[lo, hi]`` in the same unit. Why: the
     ``<metric>_mean/_lo/_hi`` columns are for code, and three of them per metric do not fit a
     page.
 
