@@ -18,7 +18,9 @@ metres, the ``step`` timeline counts decisions; rerun's 2-D view draws the y axi
 - ``q/<a>`` and ``q_lower/<a>``: per-action nominal Q-value and certified lower bound, each
   series named by the heading change the action stands for, in whole degrees (``ACTION_SERIES``:
   ``-30deg`` ... ``0deg`` (straight ahead) ... ``30deg``; positive turns counter-clockwise).
-- ``decision/action``: the chosen action index; ``decision/outcome`` (text log, last step).
+- ``decision/heading_change_deg``: the chosen action as the heading change it stands for, in
+  degrees (the view "chosen action" shows it); ``decision/action``: its index (0-10, as in the
+  model); ``decision/outcome`` (text log, last step).
 """
 
 from __future__ import annotations
@@ -72,7 +74,8 @@ def _blueprint() -> rrb.Blueprint:
             rrb.Vertical(
                 rrb.TimeSeriesView(origin="q", name="nominal Q(s_obs, a)"),
                 rrb.TimeSeriesView(origin="q_lower", name="certified lower bound Q_L(s_obs, a)"),
-                rrb.TimeSeriesView(origin="decision", name="chosen action"),
+                rrb.TimeSeriesView(origin="decision", contents="decision/heading_change_deg",
+                                   name="chosen action: heading change (deg)"),
             ),
             column_shares=[3, 2],
         ),
@@ -198,6 +201,8 @@ def record_episode(
                 f"q_lower/{series}", decisions, rr.Scalars.columns(scalars=q_lower[:, k])
             )
     rec.send_columns("decision/action", decisions, rr.Scalars.columns(scalars=actions_f))
+    rec.send_columns("decision/heading_change_deg", decisions,
+                     rr.Scalars.columns(scalars=np.degrees(ACTIONS[actions_f.astype(int)])))
     rec.set_time("step", sequence=steps)
     if outcome is not None:
         rec.log("decision/outcome", rr.TextLog(outcome))

@@ -72,7 +72,7 @@ def test_recording_holds_the_episode(tmp_path: Path) -> None:
     expected = {
         "/world/goals", "/world/agent", "/world/other", "/world/other_observed",
         "/world/eps_box", "/world/agent_path", "/world/other_path",
-        "/decision/action", "/decision/outcome",
+        "/decision/action", "/decision/heading_change_deg", "/decision/outcome",
     } | {f"/q/{name}" for name in ACTION_SERIES} | {f"/q_lower/{name}" for name in ACTION_SERIES}
     assert expected <= set(data)
 
@@ -110,6 +110,9 @@ def test_recording_holds_the_episode(tmp_path: Path) -> None:
         np.testing.assert_allclose(q_lower, episode["q_lower"][:, k])
     actions = np.concatenate(data["/decision/action"]["Scalars:scalars"])
     np.testing.assert_array_equal(actions, episode["actions"])
+    headings = np.concatenate(data["/decision/heading_change_deg"]["Scalars:scalars"])
+    np.testing.assert_allclose(headings, np.degrees(ACTIONS[episode["actions"]]))
+    assert {round(h) for h in headings} <= {int(name[:-3]) for name in ACTION_SERIES}
     assert data["/decision/outcome"]["TextLog:text"] == [["collision"]]
 
 
