@@ -22,7 +22,7 @@ export CARRL_CACHE_DIR    ?= $(CACHE)/carrl
 # multi-threaded OpenBLAS made GA3C-CADRL's forward pass 300x slower, measured).
 export OPENBLAS_NUM_THREADS ?= 1
 
-.PHONY: env test test-fast lint book figures train ship ship-highway bench clean
+.PHONY: env test test-fast lint book serve figures train ship ship-highway bench clean
 
 env: $(STAMP)
 
@@ -67,6 +67,12 @@ MODE ?= full
 ARGS ?=
 book: $(STAMP)
 	$(PY) tools/build_book.py --mode $(MODE) $(ARGS)
+
+# Serve the built book on http://127.0.0.1:$(PORT)/ until Ctrl-C (the standard library only, so
+# no venv needed): the rerun viewer in the pages needs HTTP, browsers do not run it from file://.
+PORT ?= 8000
+serve:
+	$(PYTHON) tools/serve_book.py --port $(PORT)
 
 # Kept for older instructions (`make figures FULL=1`): the same as make book.
 figures: book

@@ -20,6 +20,7 @@ sphinx:
     offline_mathjax: _ext  # MathJax served with the book when sphinx-mathjax-offline is installed
     no_figure_numbers: _ext  # numfig below, kept against sphinx_jupyterbook_latex
     single_scripts: _ext  # sphinx-thebe's inline script once per page (else a SyntaxError)
+    rerun_viewer: _ext  # the rerun web viewer beside each page's recordings (rerun-viewer directive)
   config:
     html_show_copyright: false
     numfig: false  # our figure captions cite the paper's figure numbers; ours would clash

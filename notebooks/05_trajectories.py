@@ -286,11 +286,12 @@ display(claims_table(claims, paper_column).style.hide(axis="index"))
 # %% [markdown]
 # ## Recordings
 #
-# Each canonical-swap episode above as a rerun recording in `recordings/` beside the figures
-# (the links below download them). Open one with `rerun FILE.rrd` (`pip install rerun-sdk`, the
-# version in `environment.lock`) and scrub the `step` timeline: the scene shows both agents'
-# true discs, the observed disc and the ε-box; the plots beside it each action's nominal
-# Q-value, its certified (Fast-Lin) lower bound and the chosen action.
+# Each canonical-swap episode above as a rerun recording in `recordings/` beside the figures,
+# played below by the rerun web viewer (choose the recording in the list; scrub the `step`
+# timeline at the bottom of the viewer). The scene shows both agents' true discs, the observed
+# disc and the ε-box; the plots beside it each action's nominal Q-value and its certified
+# (Fast-Lin) lower bound, one line per action named by its heading change (`-30deg` ...
+# `0deg`, straight ahead, ... `30deg`), and the chosen action as its heading change in degrees.
 
 # %%
 written = [
@@ -303,14 +304,8 @@ display(pd.DataFrame({"file": [p.name for p in written],
                       "size (kB)": [round(p.stat().st_size / 1e3, 1) for p in written]}))
 
 # %% [markdown]
-# Downloads (for the default parameters): {download}`fig5_dqn.rrd <recordings/fig5_dqn.rrd>`,
-# {download}`fig5_carrl.rrd <recordings/fig5_carrl.rrd>`,
-# {download}`fig6_eps_0.rrd <recordings/fig6_eps_0.rrd>`,
-# {download}`fig6_eps_0.1.rrd <recordings/fig6_eps_0.1.rrd>`,
-# {download}`fig6_eps_0.2.rrd <recordings/fig6_eps_0.2.rrd>`,
-# {download}`fig6_eps_0.3.rrd <recordings/fig6_eps_0.3.rrd>`,
-# {download}`fig6_eps_0.4.rrd <recordings/fig6_eps_0.4.rrd>`,
-# {download}`fig6_eps_1.rrd <recordings/fig6_eps_1.rrd>`.
+# ```{rerun-viewer} recordings/fig5_dqn.rrd recordings/fig5_carrl.rrd recordings/fig6_eps_*.rrd
+# ```
 
 # %%
 record = write_record(out_dir, "05_trajectories", {

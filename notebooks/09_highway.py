@@ -220,17 +220,20 @@ fig
 # %% [markdown]
 # ## Recording
 #
-# The same two episodes as one rerun recording (`recordings/09_highway_noise.rrd`; open it
-# with `.venv/bin/rerun FILE.rrd`): for `dqn/` and `carrl/`, the true cars, the sensed
-# positions and CARRL's ε boxes on the road, and per decision each action's nominal Q-value
-# (`q/`) and certified lower bound (`q_lower/`, CARRL only) and the action taken.
-#
-# Download: {download}`09_highway_noise.rrd <recordings/09_highway_noise.rrd>`.
+# The same two episodes as one rerun recording (`recordings/09_highway_noise.rrd`), played
+# below by the rerun web viewer: for `dqn/` and `carrl/`, the true cars, the sensed positions
+# and CARRL's ε boxes on the road, and per decision each meta-action's nominal Q-value (`q/`)
+# and certified lower bound (`q_lower/`, CARRL only), one line per meta-action
+# (`q/LANE_LEFT` ... `q/SLOWER`). Scrub the `step` timeline at the bottom of the viewer.
 
 # %%
 recording = record_highway(Path(out_dir) / "recordings" / "09_highway_noise.rrd",
                            [dqn_ep, carrl_ep], ["dqn", "carrl"])
 display(Markdown(f"`{recording.name}`: {recording.stat().st_size / 1e3:.0f} kB."))
+
+# %% [markdown]
+# ```{rerun-viewer} recordings/09_highway_noise.rrd
+# ```
 
 # %%
 nominal_point = summary[(summary["sweep"] == "iso") & (summary["perturbation"] == "none")
