@@ -74,8 +74,9 @@ def test_the_recording_header_names_the_version_that_wrote_it(tmp_path: Path) ->
 
 def _build(source: Path, viewer_cache: Path, monkeypatch: pytest.MonkeyPatch) -> tuple[Path, str]:
     """A one-page Sphinx project in ``source`` built to HTML; (html folder, warnings)."""
-    (source / "conf.py").write_text(f"import sys\nsys.path.insert(0, {str(ROOT / 'book' / '_ext')!r})"
-                                    "\nextensions = ['rerun_viewer']\n")
+    extensions = str(ROOT / "book" / "_ext")
+    (source / "conf.py").write_text(f"import sys\nsys.path.insert(0, {extensions!r})\n"
+                                    "extensions = ['rerun_viewer']\n")
     monkeypatch.setattr(rerun_viewer, "viewer_folder", lambda cache: viewer_cache)
     warnings = io.StringIO()
     app = Sphinx(str(source), str(source), str(source / "_build" / "html"),
