@@ -275,13 +275,30 @@ class RerunViewer(SphinxDirective):
             env.note_dependency(relative)
             dest = env.dlfiles.add_file(env.docname, relative)
             recordings.append((path.name, f"{up}_downloads/{dest}"))
+        _viewer_pages(env).add(env.docname)
         markup = embed_html(recordings, f"{up}{VIEWER}/index.html", version,
                             self.options.get("height", DEFAULT_HEIGHT))
         return [nodes.raw("", markup, format="html")]
 
 
+def _viewer_pages(env: object) -> set[str]:
+    """The documents with a viewer (kept in the environment, so an incremental build knows)."""
+    if not hasattr(env, "carrl_rerun_pages"):
+        env.carrl_rerun_pages = set()
+    return env.carrl_rerun_pages
+
+
+def _purge(app: Sphinx, env: object, docname: str) -> None:
+    _viewer_pages(env).discard(docname)
+
+
+def _merge(app: Sphinx, env: object, docnames: list[str], other: object) -> None:
+    _viewer_pages(env).update(_viewer_pages(other))
+
+
 def _copy(app: Sphinx, exception: Exception | None) -> None:
-    if exception is not None or app.builder.format != "html":
+    # Only a book with a viewer gets the 43 MB of it.
+    if exception is not None or app.builder.format != "html" or not _viewer_pages(app.env):
         return
     static = Path(app.outdir) / "_static"
     static.mkdir(parents=True, exist_ok=True)
@@ -297,5 +314,7 @@ def setup(app: Sphinx) -> dict[str, object]:
     """The ``rerun-viewer`` directive, its script, and the viewer's files after the build."""
     app.add_directive("rerun-viewer", RerunViewer)
     app.add_js_file(EMBED_SCRIPT, defer="defer")
+    app.connect("env-purge-doc", _purge)
+    app.connect("env-merge-info", _merge)
     app.connect("build-finished", _copy)
     return {"parallel_read_safe": True, "parallel_write_safe": True}

@@ -9,10 +9,11 @@ Debian's (``apt-get install chromium``), driven by Playwright's sync API; withou
 fail with that instruction, unless ``CARRL_SKIP_BROWSER=1`` asks for a skip.
 
 Beyond loading, a page must read as finished: its maths typeset (no ``$$`` or ``\\(`` left), no
-warning, traceback or ``PosixPath(...)`` printed into it, no ``nan`` or cut-off ``…`` in a table
-cell. The rerun viewer in the trajectories page must start and open the recording it is given
-(WebGL2 in headless Chromium comes from SwiftShader, Chromium's CPU renderer). A full-page
-screenshot of every page goes to ``_build/screenshots/`` beside the HTML.
+warning, traceback or ``PosixPath(...)`` printed into it, no ``nan`` or cut-off text (``…``,
+pandas' ``...``) in a table cell. The rerun viewer in the trajectories page must start and
+open the recording it is given (WebGL2 in headless Chromium comes from SwiftShader, Chromium's
+CPU renderer). A full-page screenshot of every page goes to ``_build/screenshots/`` beside the
+HTML.
 """
 
 from __future__ import annotations
@@ -60,7 +61,8 @@ SCREENSHOTS = "screenshots"  # beside the HTML folder, in _build
 SCREENSHOT_SUFFIX = ".jpg"
 LEFTOVERS = re.compile(r"\w*Warning\b|\bWARNING\b|Traceback|PosixPath\(")
 RAW_MATHS = re.compile(r"\$\$|\\\(|\\\[")
-BAD_CELL = re.compile(r"^(?:nan|NaN|<NA>)$|(?<!\[)…$")  # a missing value; text cut off (not "[…]")
+# A missing value; text cut off by pandas ("...") or by hand ("…"), not a quote's elision "[…]".
+BAD_CELL = re.compile(r"^(?:nan|NaN|<NA>)$|(?<!\[)(?:…|\.\.\.)$")
 VIEWER_PAGE = "_generated/05_trajectories.html"
 VIEWER_TIMEOUT_S = 90.0  # the 43 MB viewer compiled and started on a busy 2-core machine
 # The text the reader sees: visible, outside code (code may hold "$$" or "Warning" on purpose).
@@ -375,7 +377,8 @@ def test_the_check_finds_a_missing_image_a_dead_link_an_error_and_a_download(
                         "<pre>ZeroDivisionError: on purpose</pre></div>", 1)
     text = text.replace("</article>", '<a href="renamed.html">gone</a><p>the sum $$x+y$$ and '
                         r"\(z\)</p><p>UserWarning: on purpose</p><p>PosixPath('a/b.json')</p>"
-                        "<table><tr><td>nan</td><td>reached_g…</td><td>0.5</td></tr></table>"
+                        "<table><tr><td>nan</td><td>reached_g…</td><td>rewa...</td><td>0.5</td>"
+                        "<td>“ORCA […]”</td></tr></table>"
                         "</article>", 1)
     page.write_text(text.replace("</head>", '<script src="https://unpkg.com/x/x.js"></script>'
                                  "</head>", 1))
@@ -391,7 +394,8 @@ def test_the_check_finds_a_missing_image_a_dead_link_an_error_and_a_download(
     assert "printed leftover: " in problems and "UserWarning: on purpose" in problems
     assert "PosixPath('a/b.json')" in problems
     assert "table cell 'nan'" in problems and "table cell 'reached_g…'" in problems
-    assert "table cell '0.5'" not in problems
+    assert "table cell 'rewa...'" in problems
+    assert "table cell '0.5'" not in problems and "ORCA" not in problems
 
 
 @pytest.mark.notebook

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 from repo import ROOT  # tests/repo.py
 from sphinx.application import Sphinx
+from sphinx.util.docutils import docutils_namespace
 
 from carrl.domains.collision_avoidance.recording import record_episode
 
@@ -79,10 +80,11 @@ def _build(source: Path, viewer_cache: Path, monkeypatch: pytest.MonkeyPatch) ->
                                     "extensions = ['rerun_viewer']\n")
     monkeypatch.setattr(rerun_viewer, "viewer_folder", lambda cache: viewer_cache)
     warnings = io.StringIO()
-    app = Sphinx(str(source), str(source), str(source / "_build" / "html"),
-                 str(source / "_build" / "doctrees"), "html", status=None, warning=warnings,
-                 freshenv=True)
-    app.build()
+    with docutils_namespace():  # each app registers its nodes afresh (as sphinx.testing does)
+        app = Sphinx(str(source), str(source), str(source / "_build" / "html"),
+                     str(source / "_build" / "doctrees"), "html", status=None, warning=warnings,
+                     freshenv=True)
+        app.build()
     return source / "_build" / "html", warnings.getvalue()
 
 
@@ -106,6 +108,15 @@ def test_the_directive_embeds_the_viewer_with_downloads_and_the_pip_line(
     assert (html_dir / "_static" / "rerun-viewer" / "re_viewer_bg.wasm").is_file()
     assert (html_dir / "_static" / rerun_viewer.EMBED_SCRIPT).is_file()
     assert rerun_viewer.EMBED_SCRIPT in page
+
+
+def test_a_book_without_recordings_gets_no_viewer(
+    tmp_path: Path, viewer_cache: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    (tmp_path / "index.rst").write_text("Title\n=====\n\nNo recording here.\n")
+    html_dir, warnings = _build(tmp_path, viewer_cache, monkeypatch)
+    assert warnings == "" and (html_dir / "index.html").is_file()
+    assert not (html_dir / rerun_viewer.VIEWER).exists()
 
 
 def test_a_recording_of_another_rerun_version_stops_the_build(
