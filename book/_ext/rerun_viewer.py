@@ -11,8 +11,8 @@ in an iframe on ``index.html?url=<the recording>``, with the download links and 
 The copy is made for reading offline: its ``index.html`` loses the Google-fonts links, asks for
 no update check, and answers every request off its own origin itself (an empty 204) instead of
 sending it, so the viewer's anonymous usage data (``tel.rerun.io``), update check and examples
-list never leave the machine. It records the viewer's events (``recording_open``, ...) in
-``window.carrl_viewer_events`` for the browser test. The viewer must be of the version that wrote
+list never leave the machine. It records the viewer's events (``recording_open``, ...; not the
+many ``time_update``) in ``window.carrl_viewer_events`` for the browser test. The viewer must be of the version that wrote
 the recordings: the build stops with what to do when a recording's header, the ``rerun``
 binary and the installed ``rerun-sdk`` disagree. Browsers do not load WebAssembly from
 ``file://``: a page opened from disk shows a note (``make serve``) instead of the frame.
@@ -74,7 +74,8 @@ _PATCHES = (
     ("the wasm-bindgen script tag", r'(?=<script src="re_viewer\.js"></script>)', _GUARD, 1),
     ("the viewer's options", r"(const options = \{\n)",
      r"\1          check_for_updates_on_startup: false,\n"
-     r"          on_viewer_event: (event) => (window.carrl_viewer_events ||= []).push(event),\n",
+     r"          on_viewer_event: (event) => event.includes('\"time_update\"') ||\n"
+     r"            (window.carrl_viewer_events ||= []).push(event),\n",
      1),
 )
 
