@@ -12,10 +12,11 @@ The copy is made for reading offline: its ``index.html`` loses the Google-fonts 
 no update check, and answers every request off its own origin itself (an empty 204) instead of
 sending it, so the viewer's anonymous usage data (``tel.rerun.io``), update check and examples
 list never leave the machine. It records the viewer's events (``recording_open``, ...; not the
-many ``time_update``) in ``window.carrl_viewer_events`` for the browser test. The viewer must be of the version that wrote
-the recordings: the build stops with what to do when a recording's header, the ``rerun``
-binary and the installed ``rerun-sdk`` disagree. Browsers do not load WebAssembly from
-``file://``: a page opened from disk shows a note (``make serve``) instead of the frame.
+many ``time_update``) in ``window.carrl_viewer_events`` for the browser test. The viewer must
+be of the version that wrote the recordings: the build stops with what to do when a recording's
+header, the ``rerun`` binary and the installed ``rerun-sdk`` disagree. Browsers do not load
+WebAssembly from ``file://``: a page opened from disk shows a note (``make serve``) instead of
+the frame.
 
 Usage in a page (paths relative to the page; globs allowed, matched files in sorted order)::
 
@@ -80,6 +81,8 @@ _PATCHES = (
 )
 
 logger = logging.getLogger(__name__)
+# 127.0.0.1 is fetched directly, whatever proxy the environment names for the internet.
+_DIRECT = urllib.request.build_opener(urllib.request.ProxyHandler({}))
 
 
 def installed_version() -> str:
@@ -159,7 +162,7 @@ def fetch_viewer(target: Path) -> Path:
                 for name in VIEWER_FILES:
                     request = urllib.request.Request(f"{base}/{name}",
                                                      headers={"Accept-Encoding": "identity"})
-                    with urllib.request.urlopen(request, timeout=60) as response:
+                    with _DIRECT.open(request, timeout=60) as response:
                         data = response.read()
                         expected = response.headers.get("rerun-final-length")
                     if expected is not None and int(expected) != len(data):

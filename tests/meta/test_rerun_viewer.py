@@ -148,9 +148,10 @@ def test_the_server_serves_wasm_as_wasm_and_refuses_a_folder_without_a_book(
     thread.start()
     try:
         base = f"http://127.0.0.1:{server.server_address[1]}/"
-        with urllib.request.urlopen(base + "v.wasm", timeout=10) as response:
+        direct = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+        with direct.open(base + "v.wasm", timeout=10) as response:
             assert response.headers["Content-Type"] == "application/wasm"
-        with urllib.request.urlopen(base, timeout=10) as response:
+        with direct.open(base, timeout=10) as response:
             assert b"book" in response.read()
     finally:
         server.shutdown()
