@@ -58,7 +58,8 @@ class names other notebook renderers use."""
 PAGE_TIMEOUT_MS = 30_000
 VIEWPORT = {"width": 1400, "height": 900}  # a reader's wide window
 SCREENSHOTS = "screenshots"  # beside the HTML folder, in _build
-SCREENSHOT_SUFFIX = ".jpg"
+SCREENSHOT_SUFFIX = ".png"  # lossless text; ".jpg" encodes a tall page faster
+IMAGE_MAGIC = {".png": b"\x89PNG\r\n\x1a\n", ".jpg": b"\xff\xd8\xff"}
 LEFTOVERS = re.compile(r"\w*Warning\b|\bWARNING\b|Traceback|PosixPath\(")
 RAW_MATHS = re.compile(r"\$\$|\\\(|\\\[")
 # A missing value; text cut off by pandas ("...") or by hand ("…"), not a quote's elision "[…]".
@@ -255,14 +256,13 @@ def _dead_links(links: list[str], base: str, html_dir: Path) -> list[str]:
 
 
 def screenshot_path(html_dir: Path, page: str) -> Path:
-    """Where the screenshot of ``page`` goes: ``_build/screenshots/<page, / as _>.jpg``."""
+    """Where the screenshot of ``page`` goes: ``_build/screenshots/<page, / as _>.png``."""
     name = Path(page).with_suffix("").as_posix().replace("/", "_")
     return html_dir.parent / SCREENSHOTS / f"{name}{SCREENSHOT_SUFFIX}"
 
 
 def _image_options(path: Path) -> dict[str, object]:
-    # JPEG: a tall page encodes several times faster than as PNG, the text still sharp.
-    return {"type": "jpeg", "quality": 85} if path.suffix == ".jpg" else {}
+    return {"type": "jpeg", "quality": 85} if path.suffix == ".jpg" else {"type": "png"}
 
 
 def check_book(browser: Browser, html_dir: Path, staged: Path,
@@ -358,7 +358,8 @@ def test_every_page_of_the_book_loads_whole_in_chromium(browser: Browser,
     assert check_book(browser, html_dir, smoke_book, screenshots=True) == {}
     for page in pages:
         shot = screenshot_path(html_dir, page)
-        assert shot.is_file() and shot.read_bytes()[:3] == b"\xff\xd8\xff", shot  # a JPEG
+        magic = IMAGE_MAGIC[SCREENSHOT_SUFFIX]
+        assert shot.is_file() and shot.read_bytes()[:len(magic)] == magic, shot
 
 
 @pytest.mark.notebook
