@@ -15,6 +15,7 @@ import joblib
 import numpy as np
 import pandas as pd
 import pytest
+import rerun.chunk as rrc
 import torch
 from dask.distributed import Client, LocalCluster
 
@@ -23,7 +24,7 @@ from carrl.certify.ball import Ball
 from carrl.certify.network import q_network
 from carrl.domains import BUILT_IN as OPTIONAL_DOMAINS
 from carrl.domains import domain_names, get_domain
-from carrl.domains.highway.env import IDLE, OTHER_POSITIONS, PRESENCE, SENSED_POSITIONS
+from carrl.domains.highway.env import ACTIONS, IDLE, OTHER_POSITIONS, PRESENCE, SENSED_POSITIONS
 from carrl.domains.highway.figures import highway_curves, highway_trajectories
 from carrl.domains.highway.recording import record_highway
 from carrl.domains.highway.rollouts import highway_rollout, sensed_world
@@ -319,6 +320,12 @@ def test_rollout_recording_and_figures(model, tmp_path: Path) -> None:
     assert np.all(dqn.eps == 0) and np.all(carrl.eps[carrl.present] == [1.0, 0.25])
     path = record_highway(tmp_path / "rec.rrd", [dqn, carrl], ["dqn", "carrl"])
     assert path.is_file() and path.stat().st_size > 1000
+    named = sorted((step, text[0]) for chunk in rrc.RrdReader(path).stream().to_chunks()
+                   if chunk.entity_path == "/carrl/decision/action_name"
+                   for step, text in zip(*(chunk.to_record_batch().to_pydict()[column]
+                                           for column in ("step", "TextLog:text")), strict=True))
+    # one name per decision: the action taken, by highway-env's name
+    assert named == [(t, ACTIONS[a]) for t, a in enumerate(carrl.actions[: carrl.steps])]
     with pytest.raises(ValueError, match="one label per episode"):
         record_highway(tmp_path / "bad.rrd", [dqn], ["a", "b"])
     with pytest.raises(ValueError, match="identifiers"):

@@ -10,9 +10,10 @@ highway-env's own renderer does); the ``step`` timeline counts decisions (1 per 
 Entities: ``world/lanes`` (static lane markings), ``world/ego`` and ``world/others`` (true cars
 as 5 x 2 m boxes), ``world/sensed`` (the observed cars' sensed centres), ``world/eps_boxes`` (the
 boxes CARRL assumed the true centres to lie in), ``q/<ACTION>``, ``q_lower/<ACTION>`` (series
-named by highway-env's meta-actions: ``LANE_LEFT``, ``IDLE``, ...), ``decision/action`` and
-``decision/outcome``. Several episodes (e.g. the DQN and CARRL on the same episode and noise) go
-into one file as separate recordings' worth of entities under a prefix each.
+named by highway-env's meta-actions: ``LANE_LEFT``, ``IDLE``, ...), ``decision/action`` (the
+action's index), ``decision/action_name`` (its name, as text) and ``decision/outcome``.
+Several episodes (e.g. the DQN and CARRL on the same episode and noise) go into one file as
+separate recordings' worth of entities under a prefix each.
 """
 
 from __future__ import annotations
@@ -60,6 +61,8 @@ def _blueprint(prefixes: Sequence[str]) -> rrb.Blueprint:
               for p in prefixes
               for what, label in (("q", "nominal Q(s_obs, a)"),
                                   ("q_lower", "certified lower bound Q_L(s_obs, a)"))]
+    series += [rrb.TextLogView(origin=f"{p}/decision", name=f"{p}: action taken, outcome")
+               for p in prefixes]
     return rrb.Blueprint(
         rrb.Horizontal(rrb.Vertical(*scenes), rrb.Vertical(*series), column_shares=[3, 2]),
         collapse_panels=True,
@@ -103,6 +106,9 @@ def _log_episode(rec: rr.RecordingStream, prefix: str, episode: HighwayEpisode,
                              rr.Scalars.columns(scalars=episode.q_lower[:, k]))
     rec.send_columns(f"{prefix}/decision/action", decisions,
                      rr.Scalars.columns(scalars=episode.actions.astype(np.float64)))
+    for t, action in enumerate(episode.actions[:steps]):  # the index above, by its name
+        rec.set_time("step", sequence=t)
+        rec.log(f"{prefix}/decision/action_name", rr.TextLog(ACTIONS[int(action)]))
     rec.set_time("step", sequence=steps)
     rec.log(f"{prefix}/decision/outcome",
             rr.TextLog(f"{episode.outcome} after {steps} decisions, mean speed "
