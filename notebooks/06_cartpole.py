@@ -60,10 +60,19 @@ from carrl.paper.claims import (
     higher_than,
     holds_typically,
     lower_than,
+    matches_paper,
     rank_correlated,
     write_record,
 )
-from carrl.paper.protocol import CARTPOLE_CLAIMS, CARTPOLE_SETTING, check_mode, paper_label
+from carrl.paper.protocol import (
+    CARTPOLE_CLAIMS,
+    CARTPOLE_NUMBERS,
+    CARTPOLE_SETTING,
+    CARTPOLE_SOLVED,
+    PAPER_PRECISION,
+    check_mode,
+    paper_label,
+)
 from carrl.study.distribution import (
     median_recovery,
     per_network,
@@ -87,7 +96,7 @@ results = load_study()
 protocol = results.protocol
 config = get_config("cartpole")
 SHIPPED = results.selected_seed
-PAPER = {"nominal": 199.0, "noisy": 141.0, "carrl_paper": 180.0}
+PAPER = CARTPOLE_NUMBERS
 
 # %% [markdown]
 # ## Verification of the shipped results
@@ -194,8 +203,8 @@ fig
 # the noise; the red line is the shipped network.
 
 # %%
-fig = reward_vs_eps_per_network(long, SHIPPED, [(0.0, 141, "paper: DQN"),
-                                                (PAPER_EPS, 180, "paper: CARRL")])
+fig = reward_vs_eps_per_network(long, SHIPPED, [(0.0, PAPER["noisy"], "paper: DQN"),
+                                                (PAPER_EPS, PAPER["carrl_paper"], "paper: CARRL")])
 save_figure(fig, out_dir, "06_cartpole_reward_vs_eps")
 fig
 
@@ -309,16 +318,22 @@ rho = Estimate(hypothesis["rho"], hypothesis["ci_lo"], hypothesis["ci_hi"])
 share = {kind: Estimate(frac[kind]["fraction"], *frac[kind]["ci"]) for kind in frac}
 claims = [
     Claim.judged("Sec. 5.2", CARTPOLE_CLAIMS["nominal"],
-                 f"{mine['nominal'].text(digits=1)} (paper 199)",
-                 at_least(mine["nominal"], 195, 180), "the shipped network's nominal reward"),
+                 f"{mine['nominal'].text(digits=1)} (paper {PAPER['nominal']:g})",
+                 at_least(mine["nominal"], CARTPOLE_SOLVED, PAPER["carrl_paper"]),
+                 "the shipped network's nominal reward"),
     Claim.judged("Sec. 5.2", CARTPOLE_CLAIMS["noise"],
                  f"{mine['noisy'].text(digits=1)} vs {mine['nominal'].text(digits=1)} (paper "
-                 "141 vs 199)", lower_than(mine["noisy"], mine["nominal"]),
-                 "the shipped network under noise against its nominal reward"),
+                 f"{PAPER['noisy']:g} vs {PAPER['nominal']:g})",
+                 matches_paper(mine["noisy"], PAPER["noisy"], PAPER_PRECISION,
+                               lower_than(mine["noisy"], mine["nominal"])),
+                 "the shipped network under noise (its reward, and against its nominal reward)"),
     Claim.judged("Sec. 5.2", CARTPOLE_CLAIMS["carrl"],
                  f"{mine['carrl_paper'].text(digits=1)} vs {mine['noisy'].text(digits=1)} "
-                 "(paper 180 vs 141)", higher_than(mine["carrl_paper"], mine["noisy"]),
-                 "the shipped network: CARRL at ε = 0.05 against the DQN, both under noise"),
+                 f"(paper {PAPER['carrl_paper']:g} vs {PAPER['noisy']:g})",
+                 matches_paper(mine["carrl_paper"], PAPER["carrl_paper"], PAPER_PRECISION,
+                               higher_than(mine["carrl_paper"], mine["noisy"])),
+                 "the shipped network: CARRL at ε = 0.05 (its reward, and against the DQN, both "
+                 "under noise)"),
     Claim.judged("Sec. 5.2", CARTPOLE_CLAIMS["generalize"],
                  f"{frac['scalar']['k']} of {frac['scalar']['n']} networks recover half the "
                  f"loss ({share['scalar'].text(digits=2)})",
@@ -348,9 +363,10 @@ k_half = frac["scalar"]["k"]
 verdict = dict(zip(mine, (claim.verdict for claim in claims[:3]), strict=True))  # in order
 display(Markdown(
     f"**The finding.** On the shipped network the paper's nominal number is "
-    f"{verdict['nominal']} ({mine['nominal'].mean:.0f}; paper 199), its drop under noise "
-    f"{verdict['noisy']} ({mine['noisy'].mean:.0f}; paper 141) and CARRL's recovery "
-    f"{verdict['carrl_paper']} ({mine['carrl_paper'].mean:.0f}; paper 180). Over the "
+    f"{verdict['nominal']} ({mine['nominal'].mean:.0f}; paper {PAPER['nominal']:g}), its drop "
+    f"under noise {verdict['noisy']} ({mine['noisy'].mean:.0f}; paper {PAPER['noisy']:g}) and "
+    f"CARRL's recovery {verdict['carrl_paper']} ({mine['carrl_paper'].mean:.0f}; paper "
+    f"{PAPER['carrl_paper']:g}). Over the "
     f"{len(at_paper)} eligible networks, CARRL at ε = {PAPER_EPS:g} under the noise beats the "
     f"DQN on average for {int((gain > 0).sum())} (with its interval above the DQN's mean for "
     f"{len(above)}: seeds {sorted(int(s) for s in above['seed']) or 'none'}), recovers half "

@@ -7,7 +7,8 @@ changed result changes the verdict.
 - ``Estimate(mean, lo, hi)``: a number with its (95 %) interval.
 - Rules (each returns a ``Judgement``: the verdict and the rule's text): ``lower_than``,
   ``higher_than``, ``at_most``, ``at_least``, ``largest``, ``correlated``, ``uncorrelated``,
-  ``both_hold``, ``increasing``, ``holds_typically`` (an effect over many trained networks),
+  ``both_hold``, ``increasing``, ``matches_paper`` (the paper's number within our interval),
+  ``holds_typically`` (an effect over many trained networks),
   ``rank_correlated`` (Spearman's rho of a stated sign).
 - ``Claim``: one row of a page's claims table; ``claims_table`` builds the table,
   ``claims_markdown`` the page's view of it (verdict counts first, each quote once).
@@ -49,6 +50,7 @@ __all__ = [
     "increasing",
     "largest",
     "lower_than",
+    "matches_paper",
     "rank_correlated",
     "uncorrelated",
     "verdict_counts",
@@ -203,6 +205,34 @@ def at_least(value: Estimate, reproduced_above: float, partly_above: float,
     if value.mean >= a:
         return Judgement(REPRODUCED, rule)
     return Judgement(PARTLY if value.mean >= b else NOT, rule)
+
+
+def matches_paper(ours: Estimate, paper: float, precision: float,
+                  direction: Judgement) -> Judgement:
+    """The paper's number itself, not only its direction: ``paper`` (reported to ``precision``,
+    e.g. 0.5 for whole numbers) within our 95 % interval and ``direction`` reproduced ->
+    reproduced; the direction right (reproduced or partly) but the paper's value outside our
+    interval -> partly; otherwise not reproduced.
+
+    :param ours: our estimate of the quantity the paper reports.
+    :param paper: the paper's value.
+    :param precision: half the unit the paper rounds to (its value stands for ``paper ±
+        precision``), >= 0.
+    :param direction: the verdict on the claim's direction (e.g. ``lower_than`` the nominal).
+    """
+    ours = _estimate("ours", ours)
+    value, half = _finite("paper", paper), _finite("precision", precision)
+    if half < 0:
+        raise ValueError(f"precision must be >= 0, got {precision}")
+    if not isinstance(direction, Judgement):
+        raise TypeError(f"direction must be a Judgement, got {type(direction).__name__}")
+    rule = (f"the paper's {value:g} (±{half:g}, its rounding) inside our 95 % interval and "
+            f"{direction.rule.split(':')[0]}: reproduced; the direction right but the paper's "
+            "value outside our interval: partly; otherwise: not reproduced")
+    inside = ours.lo - half <= value <= ours.hi + half
+    if inside and direction.verdict == REPRODUCED:
+        return Judgement(REPRODUCED, rule)
+    return Judgement(PARTLY if direction.verdict != NOT else NOT, rule)
 
 
 def holds_typically(share: Estimate, count: int, typical: float = 0.5) -> Judgement:

@@ -29,9 +29,12 @@ from carrl.experiments.sweep import SweepConfig
 
 __all__ = [
     "CARTPOLE_CLAIMS",
+    "CARTPOLE_NUMBERS",
+    "CARTPOLE_SOLVED",
     "CARTPOLE_SETTING",
     "CLAIMS",
     "MODES",
+    "PAPER_PRECISION",
     "PAPER_SETTING",
     "RobustnessGrid",
     "SwapProtocol",
@@ -346,3 +349,16 @@ CARTPOLE_CLAIMS: dict[str, str] = {
                   "vector",
 }
 """The paper's CartPole claims (Sec. 5.2) and its motivation of a vector eps (Sec. 1), quoted."""
+
+
+CARTPOLE_NUMBERS: dict[str, float] = {"nominal": 199.0, "noisy": 141.0, "carrl_paper": 180.0}
+"""The paper's CartPole rewards (Sec. 5.2): the nominal DQN, the DQN under uniform noise
+sigma = 0.25 and CARRL at eps = 0.05 under the same noise (steps balanced, of at most 200)."""
+
+PAPER_PRECISION = 0.5
+"""The paper reports these rewards in whole steps: each stands for its value ± 0.5."""
+
+CARTPOLE_SOLVED = 195.0
+"""gym's threshold for CartPole-v0 "solved" (a mean reward of 195 over 100 episodes): the
+nominal DQN's reward at least this is the paper's 199 reproduced (the paper's 199 is itself
+above it); at least 180, the paper's CARRL level, partly."""

@@ -30,6 +30,7 @@ from carrl.paper.claims import (
     increasing,
     largest,
     lower_than,
+    matches_paper,
     rank_correlated,
 )
 from carrl.paper.protocol import CLAIMS, RobustnessGrid, with_unperturbed
@@ -359,3 +360,25 @@ def test_the_other_pages_rules_say_no_to_a_false_world(claim: str) -> None:
     false_world, true_world = OTHER_PAGES[claim]
     assert false_world().verdict == NOT
     assert true_world().verdict == REPRODUCED
+
+
+# --- the paper's numbers, not only their directions (CartPole 141 and 180) ---------------------
+def test_a_paper_number_is_checked_as_a_number() -> None:
+    nominal = Estimate(200.0, 200.0, 200.0)
+    like_paper = Estimate(142.0, 130.0, 150.0)  # the paper's 141 inside our interval
+    assert matches_paper(like_paper, 141, 0.5, lower_than(like_paper, nominal)).verdict \
+        == REPRODUCED
+    # a world where noise costs little: the drop is real, 141 is not (the old rule said yes)
+    mild = Estimate(190.0, 185.0, 195.0)
+    assert lower_than(mild, nominal).verdict == REPRODUCED
+    assert matches_paper(mild, 141, 0.5, lower_than(mild, nominal)).verdict == PARTLY
+    # a world where noise costs nothing: no drop at all
+    assert matches_paper(nominal, 141, 0.5, lower_than(nominal, nominal)).verdict == NOT
+    # the paper's rounding: 141 stands for [140.5, 141.5]
+    edge = Estimate(141.4, 141.4, 150.0)
+    assert matches_paper(edge, 141, 0.5, lower_than(edge, nominal)).verdict == REPRODUCED
+    assert matches_paper(edge, 141, 0.0, lower_than(edge, nominal)).verdict == PARTLY
+    with pytest.raises(ValueError, match="precision"):
+        matches_paper(edge, 141, -1, lower_than(edge, nominal))
+    with pytest.raises(TypeError, match="Judgement"):
+        matches_paper(edge, 141, 0.5, "reproduced")
