@@ -362,12 +362,18 @@ def test_every_page_of_the_book_loads_whole_in_chromium(browser: Browser,
         assert shot.is_file() and shot.read_bytes()[:len(magic)] == magic, shot
 
 
+def html_copy(book: Path, tmp_path: Path) -> Path:
+    """A copy of ``book``'s HTML build to break on purpose (the shared smoke book stays intact)."""
+    html_dir = tmp_path / "html"
+    shutil.copytree(book / "_build" / "html", html_dir)
+    return html_dir
+
+
 @pytest.mark.notebook
 def test_the_check_finds_a_missing_image_a_dead_link_an_error_and_a_download(
     browser: Browser, smoke_book: Path, tmp_path: Path
 ) -> None:
-    html_dir = tmp_path / "html"
-    shutil.copytree(smoke_book / "_build" / "html", html_dir)
+    html_dir = html_copy(smoke_book, tmp_path)
     page = html_dir / "_generated" / f"{build_book.notebook_sources()[0].stem}.html"
     text = page.read_text()
     image = re.search(r'<img[^>]+src="([^"]+\.png)"', text).group(1)
@@ -429,8 +435,7 @@ def test_the_rerun_viewer_in_the_page_opens_its_recording(browser: Browser,
 def test_the_viewer_check_finds_a_viewer_that_cannot_start(
     browser: Browser, smoke_book: Path, tmp_path: Path
 ) -> None:
-    html_dir = tmp_path / "html"
-    shutil.copytree(smoke_book / "_build" / "html", html_dir)
+    html_dir = html_copy(smoke_book, tmp_path)
     (html_dir / "_static" / "rerun-viewer" / "re_viewer_bg.wasm").unlink()
     with serve(html_dir) as base:
         problems, events = check_viewer(browser, base, VIEWER_PAGE)
