@@ -69,17 +69,22 @@ def exact_extremes(net: Any, ball: Ball) -> Extremes:
         raise ValueError("exact bounds need p in {1, inf}: an L_2 ball is not a linear constraint")
     prepared = prepare(net, dtype=torch.float64)
     hidden = _hidden_bounds(prepared, ball)
-    eps = np.broadcast_to(ball.eps, ball.center.shape)
+    center, eps = ball.center, np.broadcast_to(ball.eps, ball.center.shape)
+    divisor = prepared.input_divisor  # the program is over the ball the layers see
+    if divisor is not None:
+        center, eps = center / divisor, eps / divisor
     n_actions, n = prepared.n_outputs, ball.n
     lower, upper = np.empty((ball.batch, n_actions)), np.empty((ball.batch, n_actions))
     argmin, argmax = np.empty((ball.batch, n_actions, n)), np.empty((ball.batch, n_actions, n))
     with silenced_output():
         for i in range(ball.batch):
-            program = _Program(prepared, ball.center[i], eps[i], ball.p == 1.0,
+            program = _Program(prepared, center[i], eps[i], ball.p == 1.0,
                                [(lo[i], hi[i]) for lo, hi in hidden])
             for action in range(n_actions):
                 lower[i, action], argmin[i, action] = program.solve(action, sense=1.0)
                 upper[i, action], argmax[i, action] = program.solve(action, sense=-1.0)
+    if divisor is not None:  # back in the observation's units
+        argmin, argmax = argmin * divisor, argmax * divisor
     return Extremes(QBounds(torch.from_numpy(lower), torch.from_numpy(upper)), argmin, argmax)
 
 

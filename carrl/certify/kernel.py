@@ -82,7 +82,10 @@ def layer_input(net: PreparedNet, ball: Ball) -> LayerInput:
     # A center or eps beyond float32's range becomes inf here (numpy warns); the bounds through
     # it are then not finite, which _relax or _finite turns into a ValueError.
     dtype = net.W[1].dtype
-    s_adv, eps = ball.center.astype(dtype, copy=False), ball.eps.astype(dtype, copy=False)
+    center, eps = ball.center, ball.eps
+    if net.input_divisor is not None:  # the ball the layers see (PreparedNet: exact for every p)
+        center, eps = center / net.input_divisor, eps / net.input_divisor
+    s_adv, eps = center.astype(dtype, copy=False), eps.astype(dtype, copy=False)
     w1, columns = net.W[1], None
     if ball.batch >= LARGE_BATCH:  # for small batches the indexing costs more than it saves
         moving = ball.moving

@@ -1,12 +1,14 @@
 """The networks the math works on: converted at the edge, snapshotted once.
 
-Bounds, attacks and the CARRL policy accept a ``torch.nn.Sequential`` of ``Linear``/``ReLU``
-(``Flatten`` allowed), an SB3 ``DQN`` model, or its ``QNetwork``. They are converted here, once:
-``q_network`` gives the torch module to evaluate and differentiate, ``linear_modules`` the
-validated ``Linear`` layers and ``linear_relu_layers`` the ``(W, b)`` list; ``prepare`` makes the
-``PreparedNet``, a read-only numpy snapshot of the weights in the arrays the bounds use, cached
-per module and re-made whenever the module's parameters change, so a network trained further or
-``load_state_dict``-ed is never bounded with its old weights.
+Bounds, attacks and the CARRL policy accept a ``torch.nn.Sequential`` of ``Linear``/``Conv2d``
+layers with ``ReLU`` s between (``Flatten`` allowed; a conv net starts with
+``nn.Unflatten(1, (C, H, W))``: ``carrl.certify.lowering``), an SB3 ``DQN`` model, or its
+``QNetwork`` (``carrl.certify.sb3``). They are converted here, once: ``q_network`` gives the torch
+module of flat observations to evaluate and differentiate, ``lowered`` the validated affine
+layers (a conv as its dense matrix) and ``linear_relu_layers`` the ``(W, b)`` list; ``prepare``
+makes the ``PreparedNet``, a read-only numpy snapshot of the weights in the arrays the bounds
+use, cached per module and re-made whenever the module's parameters change, so a network trained
+further or ``load_state_dict``-ed is never bounded with its old weights.
 
 Why numpy: at batch 1 (the CARRL policy bounds one observation per step) a numpy operation costs
 about a microsecond where a torch one costs several, and at large batches numpy's products were
@@ -24,20 +26,25 @@ import numpy as np
 import torch
 from torch import nn
 
+from carrl.certify.lowering import Lowered, lower
+from carrl.certify.sb3 import sb3_q_network
+
 __all__ = [
     "PreparedNet",
-    "linear_modules",
     "linear_relu_layers",
+    "lowered",
     "prepare",
     "q_network",
 ]
 
-def q_network(net: Any) -> nn.Sequential:
-    """Return the ``nn.Sequential`` that maps observations to Q-values.
 
-    Accepts an ``nn.Sequential``, an SB3 ``DQN`` (``model.q_net.q_net``) or an SB3 ``QNetwork``
-    (``q_net.q_net``). SB3's feature extractor for ``MlpPolicy`` is a plain ``Flatten``, so the
-    inner ``q_net`` sees the raw observation.
+def q_network(net: Any) -> nn.Sequential:
+    """Return the ``nn.Sequential`` that maps (flat) observations to Q-values.
+
+    Accepts an ``nn.Sequential``, an SB3 ``DQN`` or its ``QNetwork``. For SB3's ``MlpPolicy`` on
+    observations it does not scale that is ``model.q_net.q_net`` (the ``FlattenExtractor`` is the
+    identity on flat vectors); otherwise a ``Sequential`` of the model's own layers with SB3's
+    preprocessing and the image shape made explicit (``carrl.certify.sb3``).
 
     :param net: the network or SB3 model.
     """
@@ -45,78 +52,39 @@ def q_network(net: Any) -> nn.Sequential:
         return net
     policy_q_net = getattr(net, "q_net", None)  # DQN model -> QNetwork, QNetwork -> Sequential
     if isinstance(policy_q_net, nn.Sequential):
-        _check_flatten_extractor(net)
-        return policy_q_net
+        return _sb3_or_head(net)
     if policy_q_net is not None and isinstance(getattr(policy_q_net, "q_net", None), nn.Sequential):
-        _check_flatten_extractor(policy_q_net)
-        return policy_q_net.q_net
+        return _sb3_or_head(policy_q_net)
     raise TypeError(
         f"expected a torch.nn.Sequential, an SB3 DQN or its QNetwork, got {type(net).__name__}"
     )
 
 
-def _check_flatten_extractor(q_net_module: Any) -> None:
-    extractor = getattr(q_net_module, "features_extractor", None)
-    if extractor is None:
-        return
-    inner = getattr(extractor, "flatten", None)
-    children = list(extractor.children())
-    if not (isinstance(inner, nn.Flatten) and len(children) == 1):
-        raise TypeError(
-            f"unsupported SB3 features extractor {type(extractor).__name__}: "
-            "only MlpPolicy's FlattenExtractor can be bounded"
-        )
+def _sb3_or_head(q_net_module: Any) -> nn.Sequential:
+    if getattr(q_net_module, "features_extractor", None) is None:
+        return q_net_module.q_net  # no extractor: the head sees the observation
+    return sb3_q_network(q_net_module)
 
 
-def linear_modules(net: Any) -> list[tuple[int, nn.Linear]]:
-    """The ``Linear`` layers of an alternating Linear/ReLU network, with their index in it.
-
-    A ReLU is implied between consecutive Linear layers and none after the last. ``Flatten`` layers
-    are skipped (inputs are already flat vectors). Any other layer raises ``TypeError`` naming it.
-    The index (position in the ``nn.Sequential``) lets errors name the layer they are about.
+def lowered(net: Any) -> Lowered:
+    """The network's affine layers, validated (``carrl.certify.lowering.lower``).
 
     :param net: anything ``q_network`` accepts.
     """
-    seq = q_network(net)
-    linears: list[tuple[int, nn.Linear]] = []
-    expect_linear = True
-    for index, module in enumerate(seq):
-        if isinstance(module, nn.Flatten):
-            continue
-        if isinstance(module, nn.Linear):
-            if not expect_linear:
-                raise TypeError(f"layer {index}: two Linear layers without a ReLU between them")
-            linears.append((index, module))
-            expect_linear = False
-        elif isinstance(module, nn.ReLU):
-            if expect_linear:
-                raise TypeError(f"layer {index}: ReLU must follow a Linear layer")
-            expect_linear = True
-        else:
-            raise TypeError(
-                f"unsupported layer {index}: {type(module).__name__} "
-                "(only Linear, ReLU and Flatten can be bounded)"
-            )
-    if not linears:
-        raise TypeError("the network has no Linear layer")
-    if expect_linear:
-        raise TypeError("the network ends with a ReLU; the Q-value layer must be Linear")
-    return linears
+    return lower(q_network(net))
 
 
 def linear_relu_layers(net: Any) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """Extract ``[(W1, b1), ..., (Wm, bm)]`` from an alternating Linear/ReLU network.
+    """Extract ``[(W1, b1), ..., (Wm, bm)]`` from an alternating affine/ReLU network.
 
-    The structure rules are ``linear_modules``'. The tensors are detached views of the network's
-    parameters (a Linear without bias gets a zero bias).
+    The structure rules are ``carrl.certify.lowering.lower``'s. For a ``Linear`` the tensors are
+    detached views of its parameters (a Linear without bias gets a zero bias), for a ``Conv2d``
+    its dense matrix on flat vectors. An ``ObservationScale`` (SB3's ``/ 255``) is not in them:
+    the layers act on ``x / input_divisor`` (``prepare(net).input_divisor``).
 
     :param net: anything ``q_network`` accepts.
     """
-    layers = []
-    for _, module in linear_modules(net):
-        bias = module.bias if module.bias is not None else torch.zeros(module.out_features)
-        layers.append((module.weight.detach(), bias.detach()))
-    return layers
+    return [(layer.weight, layer.bias) for layer in lowered(net).layers]
 
 
 _NUMPY_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
@@ -142,7 +110,14 @@ class PreparedNet:
     Indexed as in the paper: ``W[k]``, ``b[k]`` are ``W^(k)``, ``b^(k)`` for ``k = 1..m``
     (``W[0]`` and ``b[0]`` are ``None``). ``prepare(module)`` caches one per module and re-makes
     it when the module's parameters change; a ``PreparedNet`` handed around by itself stays what
-    it was when made.
+    it was when made. Conv layers are in it as their dense matrices (``carrl.certify.lowering``).
+
+    Observations and balls are in the observation's units: where ``input_divisor`` is set (SB3's
+    image scaling), ``forward``, ``magnitude``, ``torch_forward`` and the techniques divide the
+    observation, and a ball's center and radii, by it before the first layer. A diagonal map sends
+    ``Ball(c, eps, p)`` onto ``Ball(c / d, eps / d, p)`` exactly for every ``p`` and leaves the
+    weights the network's own (folding ``1 / d`` into ``W^(1)`` would round every weight); its one
+    float64 rounding lies inside the rounding margin's allowance for converting the ball.
     """
 
     W: tuple[np.ndarray | None, ...]
@@ -153,6 +128,8 @@ class PreparedNet:
     chunk: int  # balls per pass (see _CHUNK_BYTES)
     abs_chain: np.ndarray  # |W^(m)| ... |W^(1)|, (n_m, n_0) float64: magnitudes (rounding)
     abs_offset: np.ndarray  # sum_k |W^(m)| ... |W^(k+1)| |b^(k)|, (n_m,) float64
+    input_divisor: float | None = None  # the layers see observation / input_divisor (SB3's 255)
+    in_shape: tuple[int, ...] | None = None  # one observation's (C, H, W) where known
     _derived: dict[Any, Any] = field(default_factory=dict, repr=False)  # see derived()
 
     @property
@@ -197,6 +174,9 @@ class PreparedNet:
         :param center: ``(B, n_0)`` box centres.
         :param eps: the box's half-widths (a scalar or broadcastable to ``center``).
         """
+        if self.input_divisor is not None:
+            return ((np.abs(center) + eps) / self.input_divisor) @ self.abs_chain.T \
+                + self.abs_offset
         return (np.abs(center) + eps) @ self.abs_chain.T + self.abs_offset
 
     def forward(self, x: np.ndarray) -> np.ndarray:
@@ -207,6 +187,8 @@ class PreparedNet:
 
         :param x: ``(B, n_0)`` observations.
         """
+        if self.input_divisor is not None:
+            x = np.asarray(x, dtype=np.float64) / self.input_divisor
         a = np.asarray(x, dtype=self.W[1].dtype)
         for k in range(1, self.depth):
             a = np.maximum(a @ self.W[k].T + self.b[k], 0)
@@ -234,7 +216,7 @@ class PreparedNet:
         layers = self.derived("torch layers", lambda: [
             (torch.from_numpy(w.copy()), torch.from_numpy(b.copy()))
             for w, b in zip(self.weights, self.biases, strict=True)])
-        a = x
+        a = x if self.input_divisor is None else x / self.input_divisor
         for k, (w, b) in enumerate(layers):
             a = torch.nn.functional.linear(a, w, b)
             if k < len(layers) - 1:
@@ -258,7 +240,9 @@ def _abs_chain(weights: list[np.ndarray], biases: list[np.ndarray]) -> tuple[np.
     return _frozen(chain), _frozen(offset)
 
 
-def _from_arrays(weights: list[np.ndarray], biases: list[np.ndarray]) -> PreparedNet:
+def _from_arrays(weights: list[np.ndarray], biases: list[np.ndarray],
+                 input_divisor: float | None = None,
+                 in_shape: tuple[int, ...] | None = None) -> PreparedNet:
     abs_chain, abs_offset = _abs_chain(weights, biases)
     return PreparedNet(
         W=(None, *(_frozen(w) for w in weights)),
@@ -269,53 +253,60 @@ def _from_arrays(weights: list[np.ndarray], biases: list[np.ndarray]) -> Prepare
         chunk=max(LARGE_BATCH, _CHUNK_BYTES // max(2 * w.size * w.itemsize for w in weights)),
         abs_chain=abs_chain,
         abs_offset=abs_offset,
+        input_divisor=input_divisor,
+        in_shape=in_shape,
     )
 
 
 def _snapshot(seq: nn.Sequential, dtype: torch.dtype | None) -> PreparedNet:
     """Copy the weights out of ``seq`` as ``dtype``; ``ValueError`` naming a non-finite layer."""
-    linears = linear_modules(seq)
+    low = lower(seq)
     if dtype is None:
-        dtype = linears[0][1].weight.dtype
+        dtype = low.layers[0].weight.dtype
     if dtype not in _NUMPY_DTYPES:
         raise TypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
     weights, biases = [], []
-    for index, module in linears:
-        bias = module.bias if module.bias is not None else torch.zeros(module.out_features)
-        for name, tensor in (("weight", module.weight), ("bias", bias)):
+    for layer in low.layers:
+        for name, tensor in (("weight", layer.weight), ("bias", layer.bias)):
             array = tensor.detach().to(device="cpu", dtype=dtype).numpy().copy()
             if not np.isfinite(array).all():
                 raise ValueError(
-                    f"layer {index} ({module}) has a {name} with NaN or inf entries"
+                    f"layer {layer.index} ({layer.module}) has a {name} with NaN or inf entries"
                     + (f" (in {dtype})" if dtype != tensor.dtype else "")
                     + ": a bound through it would be NaN"
                 )
             (weights if name == "weight" else biases).append(array)
-    return _from_arrays(weights, biases)
+    return _from_arrays(weights, biases, low.input_divisor, low.in_shape)
 
 
 def _state(seq: nn.Sequential) -> tuple[tuple[Any, ...], tuple[Any, ...]]:
     """What a snapshot of ``seq`` depends on, and the objects whose ids that key holds.
 
-    The modules, and for each Linear its weight and bias tensors with their ``_version`` (bumped
-    by every in-place write: optimizer steps, ``load_state_dict``) and data pointer (changed by
-    ``.to()``, ``.double()``, ``param.data = ...``). The objects are kept alive with the entry,
-    so an id in the key cannot be reused by a new object. Writes through ``param.data`` bypass
-    the version counter (as they bypass autograd): call ``prepare`` on a fresh module after them.
+    The modules, and for each Linear and Conv2d its weight and bias tensors with their
+    ``_version`` (bumped by every in-place write: optimizer steps, ``load_state_dict``) and data
+    pointer (changed by ``.to()``, ``.double()``, ``param.data = ...``); for a Dropout its mode.
+    The objects are kept alive with the entry, so an id in the key cannot be reused by a new
+    object. Writes through ``param.data`` bypass the version counter (as they bypass autograd):
+    call ``prepare`` on a fresh module after them.
     """
     key: list[Any] = []
     keep: list[Any] = []
     for module in seq:
         key.append(id(module))
         keep.append(module)
-        if isinstance(module, nn.Linear):
+        if isinstance(module, _WEIGHTED):
             for tensor in (module.weight, module.bias):
                 if tensor is None:
                     key.append(None)
                 else:
                     key += (id(tensor), tensor._version, tensor.data_ptr())
                     keep.append(tensor)
+        elif isinstance(module, nn.Dropout):
+            key.append(module.training)  # a snapshot made in eval mode is not the train-mode net
     return tuple(key), tuple(keep)
+
+
+_WEIGHTED = (nn.Linear, nn.Conv2d)
 
 
 @dataclass(eq=False)
@@ -346,7 +337,8 @@ def prepare(net: Any, dtype: torch.dtype | None = None) -> PreparedNet:
         if dtype not in _NUMPY_DTYPES:
             raise TypeError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
         to = _NUMPY_DTYPES[dtype]
-        return _from_arrays([w.astype(to) for w in net.weights], [b.astype(to) for b in net.biases])
+        return _from_arrays([w.astype(to) for w in net.weights], [b.astype(to) for b in net.biases],
+                            net.input_divisor, net.in_shape)
     seq = q_network(net)
     key, keep = _state(seq)
     entry = _PREPARED.get(seq)
