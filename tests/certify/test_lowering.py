@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from conv_checks import conv_cases
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from torch import nn
@@ -14,27 +15,6 @@ from carrl.certify.lowering import ObservationScale, conv_to_dense, lower
 from carrl.certify.network import linear_relu_layers
 from carrl.certify.rounding import gamma
 from carrl.policy import forward_margin
-
-
-@st.composite
-def conv_cases(draw: st.DrawFn) -> tuple[nn.Conv2d, tuple[int, int, int]]:
-    """A random Conv2d and an input shape it accepts (any stride/padding/dilation)."""
-    groups = draw(st.sampled_from([1, 1, 1, 2, 3]))
-    c, co = groups * draw(st.integers(1, 3)), groups * draw(st.integers(1, 3))
-    kh, kw = draw(st.integers(1, 4)), draw(st.integers(1, 4))
-    dh, dw = draw(st.integers(1, 2)), draw(st.integers(1, 2))
-    mode = draw(st.sampled_from(["zeros", "zeros", "reflect", "replicate", "circular"]))
-    same = draw(st.booleans()) and mode == "zeros"
-    stride = (1, 1) if same else (draw(st.integers(1, 3)), draw(st.integers(1, 3)))
-    h, w = draw(st.integers(dh * (kh - 1) + 1, 9)), draw(st.integers(dw * (kw - 1) + 1, 9))
-    if same:
-        padding: str | tuple[int, int] = "same"
-    else:
-        limit = 3 if mode == "zeros" else 1  # reflect needs pad < size: keep every mode legal
-        padding = (draw(st.integers(0, min(limit, h - 1))), draw(st.integers(0, min(limit, w - 1))))
-    conv = nn.Conv2d(c, co, (kh, kw), stride=stride, padding=padding, dilation=(dh, dw),
-                     groups=groups, bias=draw(st.booleans()), padding_mode=mode)
-    return conv, (c, h, w)
 
 
 @pytest.mark.filterwarnings("ignore:Using padding='same'")
