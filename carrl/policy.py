@@ -156,6 +156,7 @@ class CARRLPolicy:
         layers = prepare(self.net, dtype)
         self.n_inputs = int(layers.n_inputs)
         self.n_actions = int(layers.n_outputs)
+        self.in_shape = layers.in_shape  # a conv net's (C, H, W): predict takes images too
         self._kernel = KERNELS[check_method(method)]
         self.method = method
         if sensor is None:
@@ -266,12 +267,16 @@ class CARRLPolicy:
 
         CARRL is deterministic; ``deterministic=False`` is accepted and ignored (no exploration).
 
-        :param observation: ``(n,)`` or ``(B, n)`` observations.
+        :param observation: ``(n,)`` or ``(B, n)`` observations; for a conv net also ``(C, H, W)``
+            or ``(B, C, H, W)`` images.
         :param state: unused (SB3's recurrent state).
         :param episode_start: unused.
         :param deterministic: ignored.
         """
         obs = np.asarray(observation)
+        shape = self.in_shape
+        if shape is not None and obs.ndim >= 3 and obs.shape[obs.ndim - 3:] == shape:
+            obs = obs.reshape(-1) if obs.ndim == 3 else obs.reshape(len(obs), -1)  # NCHW rows
         single = obs.ndim == 1
         decision = self.decide(obs[None] if single else obs)
         if single:

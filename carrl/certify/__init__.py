@@ -7,10 +7,15 @@ rounding margin included; ``exact_q_bounds`` (a MILP) gives the true extremes fo
 ``q_bounds(net, obs, eps, p, method)`` builds the ball and dispatches by name (``TECHNIQUES``,
 ``techniques``).
 
+Networks: ``Linear``/``ReLU`` stacks, conv nets (``Conv2d`` lowered once to its dense matrix, so
+every technique and the MILP run unchanged; the ball is over the flat NCHW observation) and SB3
+DQNs as their ``q_net`` computes them, preprocessing included.
+
 Modules: ``ball`` (the input set and its concretisation), ``network`` (networks converted and
-snapshotted once), ``kernel`` (what every technique shares, rounding included), ``linear``
-(Fast-Lin and CROWN, one back-substitution over a ``Relaxation``), ``ibp``, ``exact``,
-``rounding`` (the floating-point facts every margin and tolerance derives from).
+snapshotted once), ``lowering`` (conv layers as dense matrices, the layer rules), ``sb3`` (SB3's
+``QNetwork`` as one ``Sequential``), ``kernel`` (what every technique shares, rounding
+included), ``linear`` (Fast-Lin and CROWN, one back-substitution over a ``Relaxation``), ``ibp``,
+``exact``, ``rounding`` (the floating-point facts every margin and tolerance derives from).
 """
 
 from __future__ import annotations

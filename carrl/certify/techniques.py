@@ -10,6 +10,7 @@ from carrl.certify.ball import Ball
 from carrl.certify.ibp import ibp, ibp_kernel
 from carrl.certify.kernel import Kernel, QBounds
 from carrl.certify.linear import CROWN, FAST_LIN, RELAXATIONS, crown, fast_lin, relaxation_kernel
+from carrl.certify.network import PreparedNet, prepare
 
 __all__ = ["KERNELS", "METHODS", "TECHNIQUES", "check_method", "q_bounds"]
 
@@ -46,11 +47,34 @@ def q_bounds(
     Returns ``QBounds`` of ``(B, n_actions)`` tensors in ``dtype``, rounding margin included.
 
     :param net: an ``nn.Sequential``, SB3 ``DQN`` or ``QNetwork``, or a ``PreparedNet``.
-    :param obs: ``(n,)`` or ``(B, n)`` observations (the balls' centers).
-    :param eps: scalar, ``(n,)`` or ``(B, n)`` radii, every entry >= 0 (0 pins its input).
+    :param obs: ``(n,)`` or ``(B, n)`` observations (the balls' centers); for a conv net also
+        ``(B, C, H, W)`` images (flattened in NCHW order, as the ball is).
+    :param eps: scalar, ``(n,)`` or ``(B, n)`` radii, every entry >= 0 (0 pins its input); with
+        images also ``(C, H, W)`` or ``(B, C, H, W)``.
     :param p: the ball's norm, 1, 2 or inf.
     :param method: one of ``METHODS`` (default the paper's Fast-Lin).
     :param dtype: ``torch.float32`` or ``torch.float64`` arithmetic (default the network's;
         float64 makes the rounding margin negligible, at about twice the cost on large batches).
     """
+    if getattr(obs, "ndim", 0) > 2:  # images: the ball is over the flat NCHW vector
+        obs, eps = _flat_images(prepare(net, dtype), obs, eps)
     return TECHNIQUES[check_method(method)](net, Ball(obs, eps, p), dtype)
+
+
+def _flat_images(net: PreparedNet, obs: Any, eps: Any) -> tuple[Any, Any]:
+    """``(B, C, H, W)`` observations (and radii of that shape) as ``(B, C H W)`` rows.
+
+    Unchanged where the network has no image shape.
+    """
+    shape = net.in_shape
+    if shape is None:  # not a conv net: the ball says which shapes it takes
+        return obs, eps
+    if tuple(obs.shape[1:]) != shape:
+        raise ValueError(f"obs of shape {tuple(obs.shape)}: the network takes (B, "
+                         f"{net.n_inputs}) flat observations or (B, *{shape}) images")
+    flat = obs.reshape(len(obs), -1)
+    if getattr(eps, "ndim", 0) > 2 and tuple(eps.shape[1:]) == shape:
+        eps = eps.reshape(len(eps), -1)
+    elif getattr(eps, "ndim", 0) == 3 and tuple(eps.shape) == shape:
+        eps = eps.reshape(-1)
+    return flat, eps

@@ -134,6 +134,15 @@ def test_carrl_policy_takes_a_cnn_policy_model_as_it_is():
     bounds = q_bounds(model, obs.reshape(6, -1), 0.01, method="crown", dtype=torch.float64)
     np.testing.assert_array_equal(decision.actions, bounds.lower.numpy().argmax(1))
     assert len(linear_relu_layers(model)) == 3 and prepare(model).in_shape == (4, 10, 10)
+    images, _ = nominal.predict(obs)  # the env's (B, C, H, W) frames as they come
+    np.testing.assert_array_equal(images, greedy)
+    one, _ = nominal.predict(obs[2])
+    assert one.shape == () and one == greedy[2]
+    as_images = q_bounds(model, obs, np.full((4, 10, 10), 0.01), method="crown",
+                         dtype=torch.float64)
+    torch.testing.assert_close(as_images.lower, bounds.lower, rtol=0, atol=0)
+    with pytest.raises(ValueError, match=r"\(B, \*\(4, 10, 10\)\) images"):
+        q_bounds(model, obs[:, :3], 0.01)
 
 
 @pytest.mark.parametrize("make, message", [
