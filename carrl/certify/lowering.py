@@ -16,25 +16,25 @@ holds to Q-values, its input shape is part of the module (and of its cached snap
 argument has to travel with it through the techniques, the policy and the attacks. SB3 models
 need nothing: ``carrl.certify.sb3`` reads the shape from the observation space.
 
-Up to what size dense lowering is right: the MinAtar network (10x10xC images, one 16-channel
-3x3 conv, a 128-unit layer) lowers its conv to a ``1024 x 100C`` matrix (Breakout, C = 4:
-1024 x 400, 1.6 MB in float32, 9 % non-zero, a few milliseconds to build); a CROWN pass over
-one ball then costs ~10 ms against ~0.2 ms for the torch forward pass (one thread of a 2-core
-machine). The matrix grows with the square of the pixel count, ``(C' H' W') x (C H W)``, and so
-do memory (the snapshot keeps ``W``, ``|W|`` and ``[W; -W]``: ~5x the matrix) and CROWN's cost
-(~``2 n_2 n_1 n_0`` multiply-adds for the second layer's bounds). Measured on HxWx4 inputs with
-the same net: 8 / 55 / 200 / 714 MB and 10 / 56 / 230 / 900 ms per CROWN ball at H = 10 / 16 /
-22 / 30. Dense lowering is the right choice up to about 1e7 entries per conv (~20x20xC images
-here); ``MAX_ENTRIES`` refuses beyond 2^28. At Atari's 84x84x4 the same conv would be 107,584 x
-28,224 (3e9 entries, 11 GB in float32) and NatureCNN's layers 4.5e8 entries with ~7e12
-multiply-adds per CROWN ball, because every deeper layer's rows are pushed through conv1's
-dense matrix. A structured back-substitution would need: the coefficient rows ``A`` kept as
-``(rows, C, H, W)`` tensors and pushed through each conv by its adjoint, ``conv_transpose2d``
-(~100x fewer multiply-adds than the dense product at NatureCNN's conv1); the dual norms
-``||eps o A||_q`` taken on those tensors; for the intermediate layers' bounds, whose row count is
-the layer's neuron count, each row stored only over its receptive field (auto_LiRPA's
-"patches"; it grows by ``k - 1`` pixels per conv); ``|W|`` for IBP as a conv with ``|kernel|``;
-and a sparse MILP encoding. This dense path would stay the exact reference to test it against.
+Up to what size dense lowering is right: the MinAtar network (10x10xC images, one 16-channel 3x3
+conv, a 128-unit layer) lowers its conv to a ``1024 x 100C`` matrix (Breakout, C = 4: 1024 x 400,
+1.6 MB in float32, 9 % non-zero; ``prepare`` lowers and snapshots the whole net in ~40 ms, once);
+one ball then costs ~1 ms (IBP), ~5 ms (Fast-Lin), ~9 ms (CROWN) against ~0.3 ms for the torch
+forward pass (one thread of a shared 2-core machine). The matrix grows with the square of the pixel
+count, ``(C' H' W') x (C H W)``, and so do memory (the snapshot keeps ``W``, ``|W|`` and ``[W;
+-W]``: ~5x the matrix) and CROWN's cost (~``2 n_2 n_1 n_0`` multiply-adds for the second layer's
+bounds). Measured on HxWx4 inputs with the same net: 8 / 55 / 200 / 714 MB and 10 / 56 / 230 / 900
+ms per CROWN ball at H = 10 / 16 / 22 / 30. Dense lowering is the right choice up to about 1e7
+entries per conv (~20x20xC images here); ``MAX_ENTRIES`` refuses beyond 2^28. At Atari's 84x84x4
+the same conv would be 107,584 x 28,224 (3e9 entries, 11 GB in float32) and NatureCNN's layers
+4.5e8 entries with ~7e12 multiply-adds per CROWN ball, because every deeper layer's rows are pushed
+through conv1's dense matrix. A structured back-substitution would need: the coefficient rows ``A``
+kept as ``(rows, C, H, W)`` tensors and pushed through each conv by its adjoint,
+``conv_transpose2d`` (~100x fewer multiply-adds than the dense product at NatureCNN's conv1); the
+dual norms ``||eps o A||_q`` taken on those tensors; for the intermediate layers' bounds, whose row
+count is the layer's neuron count, each row stored only over its receptive field (auto_LiRPA's
+"patches"; it grows by ``k - 1`` pixels per conv); ``|W|`` for IBP as a conv with ``|kernel|``; and
+a sparse MILP encoding. This dense path would stay the exact reference to test it against.
 """
 
 from __future__ import annotations

@@ -10,6 +10,7 @@ import torch
 from gymnasium import spaces
 from stable_baselines3 import DQN
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor, NatureCNN
+from stable_baselines3.dqn.policies import QNetwork
 from torch import nn
 
 from carrl.certify import prepare, q_bounds, q_network
@@ -149,7 +150,7 @@ def test_carrl_policy_takes_a_cnn_policy_model_as_it_is():
     (lambda: _dqn("MlpPolicy", spaces.Discrete(5)), "one-hot"),
     (lambda: _dqn("MlpPolicy", spaces.MultiDiscrete([3, 4])), "one-hot"),
     (lambda: _dqn("MultiInputPolicy", spaces.Dict({"a": spaces.Box(-1, 1, (2,))})),
-     "Dict|features extractor"),
+     "observation space Dict"),
     (lambda: _dqn("CnnPolicy", BINARY_GRID, features_extractor_class=OwnForwardCNN,
                   normalize_images=False), "OwnForwardCNN"),
     (lambda: _dqn("MlpPolicy", spaces.Box(-1, 1, (3,)), features_extractor_class=OwnForwardFlatten),
@@ -163,7 +164,16 @@ def test_what_sb3_computes_but_carrl_cannot_bound_is_refused(make, message):
         CARRLPolicy(model, 0.1)
 
 
+class _OwnForwardQNetwork(QNetwork):
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return super().forward(obs) * 2
+
+
 def test_a_qnetwork_with_its_own_forward_or_hooks_is_refused():
+    model = SHAPES["MlpPolicy on a vector"]()
+    model.q_net.__class__ = _OwnForwardQNetwork
+    with pytest.raises(TypeError, match="overrides QNetwork.forward"):
+        q_network(model)
     model = SHAPES["MlpPolicy on a vector"]()
     model.q_net.register_forward_hook(lambda m, i, o: o + 1)
     with pytest.raises(TypeError, match="hooks"):
