@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 import pandas as pd
 import torch
 
-from carrl.certify.network import linear_relu_layers
+from carrl.certify.network import lowered
 from carrl.domains import get_domain
 from carrl.io import (
     atomic_write,
@@ -43,15 +43,21 @@ SWEEP_FORMAT = 4  # bump when the meaning of cached rows changes
 
 
 def weights_digest(net: Any) -> str:
-    """sha256 of a network's Linear layers (shapes, dtypes and values).
+    """sha256 of a network's affine layers (shapes, dtypes and values; a conv's dense matrix).
 
-    :param net: anything ``linear_relu_layers`` accepts.
+    SB3's image scaling, where there is one, is part of it (the same weights on ``x / 255`` are
+    another network); MLPs hash their layers alone, as before it existed.
+
+    :param net: anything ``carrl.certify.network.lowered`` accepts.
     """
+    low = lowered(net)
     parts = []
-    for w, b in linear_relu_layers(net):
-        for t in (w, b):
+    for layer in low.layers:
+        for t in (layer.weight, layer.bias):
             arr = t.detach().cpu().contiguous().numpy()
             parts.append(str((arr.shape, arr.dtype.str)).encode() + arr.tobytes())
+    if low.input_divisor is not None:
+        parts.append(f"input divided by {low.input_divisor!r}".encode())
     return sha256_bytes(b"".join(parts))
 
 
