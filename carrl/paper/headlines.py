@@ -30,13 +30,13 @@ def _shorten(text: str, words: int = 30) -> str:
 def headlines_markdown(records: str | os.PathLike[str]) -> str:
     """One Markdown line per page with claims: its first claim, our number and the verdict.
 
+    A build without any page that has claims (e.g. ``--only`` of one page) gets a line saying
+    so instead.
+
     :param records: the folder of the pages' record JSON files (``<out_dir>/records``).
     """
     folder = Path(records)
     files = sorted(folder.glob("*.json"))
-    if not files:
-        raise ValueError(f"no records in {folder}: execute the notebooks first "
-                         "(tools/build_book.py)")
     lines = []
     for path in files:
         record = json.loads(path.read_text(encoding="utf-8"))
@@ -58,8 +58,9 @@ def headlines_markdown(records: str | os.PathLike[str]) -> str:
             f"- {{doc}}`{first['figure']} <_generated/{path.stem}>`: the paper: "
             f"\u201c{_shorten(first['paper'])}\u201d; ours: {_shorten(first['ours'])}; "
             f"**{first['verdict']}**{caveat}.{counts}")
-    if not lines:
-        raise ValueError(f"no record in {folder} has claims")
+    if not lines:  # e.g. a partial build (--only) of pages without claims
+        return (f"*No page of this build has computed claims yet ({len(files)} records in "
+                f"`{folder.name}/`): `make book` executes every page.*\n")
     return "\n".join(lines) + "\n"
 
 

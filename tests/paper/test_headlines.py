@@ -37,11 +37,10 @@ def test_headlines_one_line_per_page_from_its_first_claim(tmp_path: Path) -> Non
 
 
 def test_headlines_refuse_what_is_not_a_page_record(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match="execute the notebooks first"):
-        headlines_markdown(tmp_path)
+    assert "No page of this build has computed claims yet (0 records" in headlines_markdown(
+        tmp_path)
+    (tmp_path / "x.json").write_text('{"claims": []}')
+    assert "(1 records" in headlines_markdown(tmp_path)  # a page without claims, e.g. 02
     (tmp_path / "x.json").write_text('{"name": "x"}')
     with pytest.raises(ValueError, match="no list of claims"):
-        headlines_markdown(tmp_path)
-    (tmp_path / "x.json").write_text('{"claims": []}')
-    with pytest.raises(ValueError, match="has claims"):
         headlines_markdown(tmp_path)
