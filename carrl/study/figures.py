@@ -118,7 +118,8 @@ def recovery_vs_diagnosis(networks: pd.DataFrame, xs: Sequence[tuple[str, str]],
     """
     require_columns(networks, ["seed", y, *[c for c, _ in xs]], "per-network table")
     with sns.axes_style("whitegrid"):
-        # about 10 inches for three panels: the text stays readable at a page's column width
+        # about 10 inches for three panels and 12 pt labels: at a page's column width the text
+        # is as large as the body text
         fig = Figure(figsize=(3.3 * len(xs), 3.8), layout="constrained")
         axes = np.atleast_1d(fig.subplots(1, len(xs), sharey=True))
         for ax, (column, label) in zip(axes, xs, strict=True):
@@ -128,8 +129,10 @@ def recovery_vs_diagnosis(networks: pd.DataFrame, xs: Sequence[tuple[str, str]],
                     ms=8, label="shipped network" if mine.any() else None)
             ax.axhline(0.5, ls="--", color="k", lw=0.8)
             ax.axhline(0.0, color="k", lw=0.8)
-            ax.set_xlabel(textwrap.fill(label, 28))
-        axes[0].set_ylabel(textwrap.fill("share of the noise loss recovered, eps = 0.05", 30))
+            ax.set_xlabel(textwrap.fill(label, 24), fontsize=12)
+            ax.tick_params(labelsize=11)
+        axes[0].set_ylabel(textwrap.fill("share of the noise loss recovered, eps = 0.05", 28),
+                           fontsize=12)
         if (networks["seed"] == shipped_seed).any():
             axes[0].legend(fontsize="small")
     return fig

@@ -127,17 +127,17 @@ def highway_trajectories(
                     what = f"t = {t} s: {episode.outcome}"
                     if episode.outcome == "crashed":
                         ax.plot(*ego, "*", color="gold", mec="k", ms=14)
-                ax.set_title(what, fontsize=11)
+                ax.set_title(what, fontsize=12)  # 12 pt at the column width: the body's 16 px
                 ax.set_yticks([0, 4, 8])
-                ax.tick_params(labelsize=9)
+                ax.tick_params(labelsize=10)
                 if col == 0:
-                    ax.set_ylabel(f"{label}\ny (m)", fontsize=11)
+                    ax.set_ylabel(f"{label}\ny (m)", fontsize=12)
             axes[row * per_episode, columns - 1].annotate(
                 f"{episode.outcome} after {episode.steps} s, {episode.speed:.1f} m/s",
                 (1.02, 0.5), xycoords="axes fraction", rotation=90, va="center",
-                fontsize=9)
+                fontsize=10)
         fig.supxlabel("x along the road (m); ego car blue, other cars red, sensed positions x, "
-                      "CARRL's eps boxes dashed", fontsize=11)
+                      "CARRL's eps boxes dashed", fontsize=12)
     return fig
 
 
