@@ -402,7 +402,9 @@ def test_the_check_finds_a_missing_image_a_dead_link_an_error_and_a_download(
     assert "PosixPath('a/b.json')" in problems
     assert "table cell 'nan'" in problems and "table cell 'reached_g…'" in problems
     assert "table cell 'rewa...'" in problems
-    assert "table cell '0.5'" not in problems and "ORCA" not in problems
+    # a number and a quote's [...] elision are not cut-off cells (the raw-maths snippet may
+    # show the planted row's text: only table-cell problems are asserted on)
+    assert "table cell '0.5'" not in problems and "table cell '“ORCA" not in problems
 
 
 @pytest.mark.notebook
