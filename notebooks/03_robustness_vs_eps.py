@@ -210,8 +210,9 @@ crown_table = pd.DataFrame({
                       zip(crown_summary["diff_lo"], crown_summary["diff_hi"], strict=True)],
     "episodes ending differently %": 100 * crown_summary["changed_mean"],
 })
-display(crown_table.pivot_table(index="ε (m)", columns=["perturbation", "magnitude (m)"],
-                                values="CROWN - Fast-Lin (pp)").round(1))
+display(table(crown_table.pivot_table(index="ε (m)", columns=["perturbation", "magnitude (m)"],
+                                      values="CROWN - Fast-Lin (pp)"),
+              digits={"ε (m)": 2}, index=True).format(precision=1, na_rep="–"))
 separated = crown_summary[(crown_summary["diff_lo"] > 0) | (crown_summary["diff_hi"] < 0)]
 by_chance = math.ceil(0.05 * len(crown_summary))  # 95 % intervals: 1 in 20 excludes 0 by chance
 nominal_same = bool((paired.loc[paired["eps"] == 0, "diff"] == 0).all())
@@ -290,8 +291,9 @@ sensor_rows = [
         ["perturbation", "magnitude", "eps", "collided_mean"]].itertuples(index=False)
 ]
 sensor_table = pd.DataFrame(sensor_rows)
-display(sensor_table.pivot_table(index="ε (m)", columns=["perturbation", "sensor model"],
-                                 values="collisions %").round(1))
+display(table(sensor_table.pivot_table(index="ε (m)", columns=["perturbation", "sensor model"],
+                                       values="collisions %"),
+              digits={"ε (m)": 2}, index=True).format(precision=1, na_rep="–"))
 
 # %%
 record = write_record(out_dir, "03_robustness_vs_eps", {

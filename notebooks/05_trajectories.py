@@ -68,7 +68,7 @@ from carrl.paper.claims import (
     Claim,
     Estimate,
     both_hold,
-    claims_table,
+    claims_markdown,
     increasing,
     lower_than,
     write_record,
@@ -290,7 +290,7 @@ def fig56_claims() -> list[Claim]:
 
 
 claims = fig56_claims()
-display(claims_table(claims, paper_column).style.hide(axis="index"))
+display(Markdown(claims_markdown(claims, paper_column)))
 
 # %% [markdown]
 # ## Recordings
@@ -309,8 +309,8 @@ written = [
 ]
 for k, e in enumerate(eps6):
     written.append(record_rollout(recordings / f"fig6_eps_{e:g}.rrd", runs6, k, float(e)))
-display(pd.DataFrame({"file": [p.name for p in written],
-                      "size (kB)": [round(p.stat().st_size / 1e3, 1) for p in written]}))
+display(table(pd.DataFrame({"recording": [p.name for p in written],
+                            "size (kB)": [p.stat().st_size / 1e3 for p in written]}), digits=1))
 
 # %% [markdown]
 # ```{rerun-viewer} recordings/fig5_dqn.rrd recordings/fig5_carrl.rrd recordings/fig6_eps_*.rrd
