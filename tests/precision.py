@@ -30,3 +30,9 @@ def float32_roundings(magnitude: float, roundings: int = 2) -> float:
 
 OBS_ROUNDING = float32_roundings(8.0)
 """Two float32 roundings of an observation below 8 (metres, m/s, radians): about 9.5e-7."""
+
+
+MILP_FEASIBILITY = 1e-6
+"""How far the network's value at an MILP optimum may be from the optimum: HiGHS's default
+feasibility tolerances (rows 1e-7, integrality 1e-6) on the test networks' order-1 weights; the
+solver's, not the CPU's, so the same on every machine."""

@@ -13,6 +13,7 @@ from conv_checks import conv_cases, probed_layers
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from per_row_reference import ref_ibp, ref_linear
+from precision import MILP_FEASIBILITY  # tests/precision.py
 from torch import nn
 
 from carrl.certify import METHODS, TECHNIQUES, prepare, q_bounds
@@ -189,6 +190,6 @@ def test_exact_extremes_of_a_conv_net_lie_inside_every_relaxation(p, scaled):
             assert Ball(obs, eps * (1 + 1e-9), p).contains(point[None]).all()
         with torch.no_grad():
             q = net(torch.as_tensor(points)).numpy()
-        np.testing.assert_allclose(np.diag(q), values, atol=1e-6)
+        np.testing.assert_allclose(np.diag(q), values, atol=MILP_FEASIBILITY)
     low, high = pgd_extremes(_AnyBatch(net), obs[0], eps, p, seed=1)
     assert np.all(lower <= low + 1e-7) and np.all(high <= upper + 1e-7)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 from bound_checks import pgd_extremes, random_net, sample_ball, stable_case
+from precision import MILP_FEASIBILITY  # tests/precision.py
 
 from carrl.certify import TECHNIQUES as BOUND_METHODS
 from carrl.certify.ball import Ball
@@ -40,7 +41,7 @@ def test_exact_extremes_are_attained_and_beyond_every_sample(p, seed):
         assert ball.contains(points[None, 0]).all() and ball.contains(points[None, 1]).all()
         with torch.no_grad():
             q = net(torch.as_tensor(points)).numpy()  # row a: the point for action a
-        np.testing.assert_allclose(np.diag(q), values, atol=1e-6)
+        np.testing.assert_allclose(np.diag(q), values, atol=MILP_FEASIBILITY)
 
 
 @pytest.mark.parametrize("p", [1, INF])

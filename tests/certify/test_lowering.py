@@ -109,8 +109,8 @@ def test_the_observation_scale_maps_the_ball_not_the_weights():
     for method in ("ibp", "fast-lin", "crown"):
         got = q_bounds(scaled, obs, 2.0, method=method)  # eps in grey levels
         want = q_bounds(plain, obs / 255.0, 2.0 / 255.0, method=method)
-        torch.testing.assert_close(got.lower, want.lower, rtol=1e-12, atol=1e-12)
-        torch.testing.assert_close(got.upper, want.upper, rtol=1e-12, atol=1e-12)
+        # the same float64 operations on the same numbers (c / 255, eps / 255): equal
+        assert torch.equal(got.lower, want.lower) and torch.equal(got.upper, want.upper)
 
 
 class _Hooked(nn.Linear):

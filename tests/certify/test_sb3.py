@@ -101,9 +101,10 @@ def test_bounds_at_eps_zero_are_the_q_values_sb3_computes(shape):
     tol = chain_tolerance(n, np.abs(q).max(), evaluations=1).atol + exact.margin.max()
     assert np.abs(exact.lower.numpy() - q).max() <= tol
     assert np.abs(exact.upper.numpy() - q).max() <= tol
-    with torch.no_grad():  # the Sequential carrl evaluates is model.q_net on flat observations
-        np.testing.assert_allclose(q_network(model)(torch.as_tensor(flat)).numpy(), q,
-                                   rtol=1e-6, atol=1e-6)
+    with torch.no_grad():  # the Sequential carrl evaluates is model.q_net on flat observations:
+        # the same torch operations on the same numbers and shapes, so the same float32 values
+        np.testing.assert_array_equal(
+            q_network(model)(torch.as_tensor(flat)).numpy().astype(np.float64), q)
     assert q_network(model) is q_network(model.q_net)  # made once: the snapshot stays cached
     assert prepare(model) is prepared
 
@@ -126,19 +127,27 @@ def test_carrl_policy_takes_a_cnn_policy_model_as_it_is():
     rng = np.random.default_rng(2)
     obs = (rng.uniform(size=(6, 4, 10, 10)) < 0.2).astype(np.float32)
     with torch.no_grad():
-        greedy = model.q_net(torch.as_tensor(obs)).argmax(1).numpy()
+        q = model.q_net(torch.as_tensor(obs)).numpy().astype(np.float64)
+    greedy = q.argmax(1)
+    # SB3's float32 pass and carrl's float32 bounds each lie within their rounding of the exact
+    # Q-values: the greedy action is the same on any machine where its lead exceeds both
+    flat = obs.reshape(6, -1)
+    top = np.sort(q, axis=1)
+    rounding = forward_margin(prepare(model), flat) + q_bounds(model, flat, 0.0).margin
+    clear = top[:, -1] - top[:, -2] > 2 * rounding
+    assert clear.sum() >= 5, (top[:, -1] - top[:, -2], rounding)
     nominal = CARRLPolicy(model, 0.0, dtype=torch.float32)
-    actions, _ = nominal.predict(obs.reshape(6, -1))
-    np.testing.assert_array_equal(actions, greedy)
+    actions, _ = nominal.predict(flat)
+    np.testing.assert_array_equal(actions[clear], greedy[clear])
     robust = CARRLPolicy(model, 0.01, method="crown")
     decision = robust.decide(obs.reshape(6, -1))
     bounds = q_bounds(model, obs.reshape(6, -1), 0.01, method="crown", dtype=torch.float64)
     np.testing.assert_array_equal(decision.actions, bounds.lower.numpy().argmax(1))
     assert len(linear_relu_layers(model)) == 3 and prepare(model).in_shape == (4, 10, 10)
     images, _ = nominal.predict(obs)  # the env's (B, C, H, W) frames as they come
-    np.testing.assert_array_equal(images, greedy)
+    np.testing.assert_array_equal(images, actions)  # the same numbers, flat or as images
     one, _ = nominal.predict(obs[2])
-    assert one.shape == () and one == greedy[2]
+    assert one.shape == () and one == actions[2]
     as_images = q_bounds(model, obs, np.full((4, 10, 10), 0.01), method="crown",
                          dtype=torch.float64)
     torch.testing.assert_close(as_images.lower, bounds.lower, rtol=0, atol=0)
