@@ -48,7 +48,6 @@ n_jobs: int = 2  # joblib workers for the sweeps (1: in this process)
 # %config InlineBackend.figure_formats = ["retina"]
 import math
 
-import numpy as np
 import pandas as pd
 import torch
 from IPython.display import Markdown, display
@@ -56,8 +55,8 @@ from IPython.display import Markdown, display
 from carrl.domains.collision_avoidance import MIXED_CYCLE
 from carrl.experiments.stats import summarize
 from carrl.experiments.sweep import sweep
-from carrl.figures import save_figure, table
-from carrl.paper.claims import Estimate, claims_markdown, write_record
+from carrl.figures import interval_table, save_figure, table
+from carrl.paper.claims import claims_markdown, write_record
 from carrl.paper.figures import robustness_vs_eps
 from carrl.paper.protocol import (
     check_mode,
@@ -67,6 +66,7 @@ from carrl.paper.protocol import (
     with_unperturbed,
 )
 from carrl.paper.robustness_claims import best_row, fig3_claims, point
+from carrl.training.train import CONFIGS
 
 check_mode(mode)
 torch.set_num_threads(1)
@@ -157,22 +157,15 @@ display(table(key_table, digits={c: 1 if "%" in c else 2 if "ε" in c else 3
 # numbers above) is shown beside it. The claim that the defense matters most under strong
 # perturbations compares the *non-zero* magnitudes only (magnitude 0 gains nothing by definition)
 # and is judged at the strongest one of our grid (the paper names 0.23 m and 0.55 m; our FGST grid
-# goes on to 0.3 m).
+# goes on to 0.3 m). "CARRL only marginally reduces the reward under no perturbations" has no
+# threshold of its own: the reward CARRL gives up at ε = 0.1 m (unperturbed, paired by episode)
+# must lie below what the same paragraph calls drastic, the nominal DQN's reward loss under each
+# strongest perturbation (paired by episode too).
 
 # %%
-def reward_drop(frame: pd.DataFrame, eps: float) -> Estimate:
-    """Unperturbed reward at ε = 0 minus at ``eps``, paired by episode, with its interval."""
-    none = frame[frame["perturbation"] == "none"].set_index(["seed", "episode"])
-    diff = (none.loc[none["eps"] == 0.0, "reward"]
-            - none.loc[np.isclose(none["eps"], eps), "reward"]).rename("drop")
-    row = summarize(diff.reset_index().assign(perturbation="none"), by=("perturbation",),
-                    metrics=("drop",)).iloc[0]
-    return Estimate.of(row, "drop")
-
-
-claims = fig3_claims(df, GRID, reward_drop(df, 0.1))
+claims = fig3_claims(df, GRID)
 unblocked = df[~df["blocked"]]
-claims_nb = fig3_claims(unblocked, GRID, reward_drop(unblocked, 0.1))
+claims_nb = fig3_claims(unblocked, GRID)
 display(Markdown(claims_markdown(
     claims, paper_column, {"verdict without blocked": [c.verdict for c in claims_nb]})
     + ("" if mode == "full" else f"\n\n({mode} mode: few episodes per point, so wide "
@@ -295,6 +288,58 @@ display(table(sensor_table.pivot_table(index="ε (m)", columns=["perturbation", 
                                        values="collisions %"),
               digits={"ε (m)": 2}, index=True).format(precision=1, na_rep="–"))
 
+# %% [markdown]
+# ## The ORCA agent's time horizon: 1 s here, 5 s in training (a deviation, measured)
+#
+# Every page evaluates against an ORCA agent with a 1 s time horizon, the reference environment's
+# when the paper's network was trained; the shipped network was trained, and its checkpoint
+# chosen, against the 5 s horizon of its training configuration. Here the same episodes without
+# perturbation and at the strongest perturbations, at the ε of the comparison above, are played
+# once more with the ORCA agent at the training's horizon. Only the episodes that meet ORCA (one
+# in four) can change; the page checks that every other episode ends exactly as before.
+# Differences are 5 s minus 1 s, paired by episode, with 95 % intervals.
+
+# %%
+TRAINING_HORIZON = CONFIGS["collision-avoidance"].env_kwargs["orca_time_horizon"]
+horizon_points = {"none": [0.0], **strongest}
+at_training_horizon = sweep(
+    fig3_config(mode, model_name, opponent=opponent, perturbations=horizon_points,
+                eps=GRID.comparison_eps, orca_time_horizon=TRAINING_HORIZON),
+    n_jobs=n_jobs, progress=False)
+horizon = at_training_horizon.merge(df, on=[*POINT, "seed", "episode"], suffixes=("_5s", "_1s"))
+if len(horizon) != len(at_training_horizon):
+    raise RuntimeError("the 5 s sweep's episodes are not a subset of the Fig. 3 sweep's")
+ENDINGS = ("collided", "reached_goal", "timed_out", "steps")
+others = horizon[horizon["opponent_1s"] != "orca"]
+non_orca_identical = all((others[f"{c}_5s"] == others[f"{c}_1s"]).all() for c in ENDINGS)
+if not non_orca_identical:
+    raise RuntimeError("episodes that never meet ORCA changed with ORCA's time horizon")
+for metric in ("collided", "reward"):
+    for side in ("1s", "5s"):
+        horizon[f"{metric}_{side}"] = horizon[f"{metric}_{side}"].astype(float)
+    horizon[f"{metric}_diff"] = horizon[f"{metric}_5s"] - horizon[f"{metric}_1s"]
+meeting_orca = horizon[horizon["opponent_1s"] == "orca"]
+horizon_summary = pd.concat([
+    summarize(frame, by=POINT, metrics=("collided_1s", "collided_5s", "collided_diff",
+                                        "reward_1s", "reward_5s", "reward_diff"))
+    .assign(episodes=name)
+    for name, frame in (("all", horizon), ("meeting ORCA", meeting_orca))
+])
+display(table(interval_table(horizon_summary, ["episodes", *POINT], [
+    "collided_1s", "collided_5s", "collided_diff", "reward_diff"], labels={
+        "collided_1s": ("collisions % (1 s)", 100.0), "collided_5s": ("collisions % (5 s)", 100.0),
+        "collided_diff": ("5 s - 1 s (pp)", 100.0), "reward_diff": ("reward, 5 s - 1 s", 1.0)}),
+    labels={"magnitude": "magnitude (m)", "eps": "ε (m)"},
+    digits={"ε (m)": 2, "magnitude (m)": 2, "collisions % (1 s)": 1, "collisions % (5 s)": 1,
+            "5 s - 1 s (pp)": 1}))
+over_all = horizon_summary[horizon_summary["episodes"] == "all"]
+changed = over_all[(over_all["collided_diff_lo"] > 0) | (over_all["collided_diff_hi"] < 0)]
+display(Markdown(
+    f"{len(others):,} episodes that never meet ORCA end identically (checked). The largest "
+    f"change in collisions over all episodes is **"
+    f"{100 * over_all['collided_diff_mean'].abs().max():.1f} percentage points**; "
+    f"{len(changed)} of {len(over_all)} points have a paired interval that excludes 0."))
+
 # %%
 record = write_record(out_dir, "03_robustness_vs_eps", {
     "mode": mode,
@@ -314,6 +359,11 @@ record = write_record(out_dir, "03_robustness_vs_eps", {
     "crown_nominal_identical": nominal_same,
     "attacks": attacks.reset_index(),
     "sensor_models": sensor_table,
+    "orca_horizon": {"training_s": TRAINING_HORIZON, "non_orca_identical": non_orca_identical,
+                     "points": horizon_summary[["episodes", *POINT, "n", "collided_1s_mean",
+                                                "collided_5s_mean", "collided_diff_mean",
+                                                "collided_diff_lo", "collided_diff_hi",
+                                                "reward_diff_mean"]]},
     "claims_without_blocked": [c.verdict for c in claims_nb],
     "paper_column": paper_column,
 }, claims)

@@ -6,7 +6,8 @@ changed result changes the verdict.
 
 - ``Estimate(mean, lo, hi)``: a number with its (95 %) interval.
 - Rules (each returns a ``Judgement``: the verdict and the rule's text): ``lower_than``,
-  ``higher_than``, ``at_most``, ``at_least``, ``largest``, ``correlated``, ``uncorrelated``,
+  ``lower_than_all`` (below every one of several references), ``higher_than``, ``at_most``,
+  ``at_least``, ``largest``, ``correlated``, ``uncorrelated``,
   ``both_hold``, ``increasing``, ``matches_paper`` (the paper's number within our interval),
   ``holds_typically`` (an effect over many trained networks),
   ``rank_correlated`` (Spearman's rho of a stated sign).
@@ -50,6 +51,7 @@ __all__ = [
     "increasing",
     "largest",
     "lower_than",
+    "lower_than_all",
     "matches_paper",
     "rank_correlated",
     "uncorrelated",
@@ -150,6 +152,29 @@ def lower_than(ours: Estimate, reference: Estimate) -> Judgement:
     if ours.hi < reference.lo:
         return Judgement(REPRODUCED, rule)
     return Judgement(PARTLY if ours.mean < reference.mean else NOT, rule)
+
+
+def lower_than_all(ours: Estimate, references: Mapping[str, Estimate]) -> Judgement:
+    """``ours`` below every reference: ``lower_than`` against each, the weakest verdict counts.
+
+    Reproduced only if the intervals are apart from every reference's; not reproduced if the
+    mean is not below some reference's mean; otherwise partly.
+
+    :param ours: our estimate.
+    :param references: the estimates to be below, by name (the name is shown in the rule), at
+        least one.
+    """
+    ours = _estimate("ours", ours)
+    if not references:
+        raise ValueError("lower_than_all needs at least one reference")
+    verdicts = [lower_than(ours, _estimate(name, ref)).verdict for name, ref in references.items()]
+    rule = ("below each of " + ", ".join(references) + " with the 95 % intervals apart: "
+            "reproduced; below every mean but overlapping some interval: partly; otherwise: "
+            "not reproduced")
+    for verdict in (NOT, PARTLY):
+        if verdict in verdicts:
+            return Judgement(verdict, rule)
+    return Judgement(REPRODUCED, rule)
 
 
 def higher_than(ours: Estimate, reference: Estimate) -> Judgement:

@@ -31,6 +31,7 @@ __all__ = [
     "CARTPOLE_CLAIMS",
     "CARTPOLE_NUMBERS",
     "CARTPOLE_SOLVED",
+    "UNPERTURBED_EPS",
     "CARTPOLE_SETTING",
     "CLAIMS",
     "MODES",
@@ -138,7 +139,8 @@ def grid(mode: str) -> RobustnessGrid:
 
 def fig3_config(mode: str, model: Any = "collision-avoidance", *, method: str = "fast-lin",
                 sensor: str | None = None, perturbations: Any = None,
-                eps: Iterable[float] | None = None, opponent: str = "mixed") -> SweepConfig:
+                eps: Iterable[float] | None = None, opponent: str = "mixed",
+                orca_time_horizon: float | None = None) -> SweepConfig:
     """The Fig. 3 sweep of ``mode`` (also Fig. 4's: the same configuration hits the cache).
 
     ``method``, ``sensor``, ``perturbations`` and ``eps`` replace the paper's choices for the
@@ -151,13 +153,18 @@ def fig3_config(mode: str, model: Any = "collision-avoidance", *, method: str = 
     :param perturbations: kind -> magnitudes (None: ``grid(mode).perturbations()``).
     :param eps: CARRL's eps values (None: ``grid(mode).eps``).
     :param opponent: the other agents' policy (``"mixed"``: the paper's cycle).
+    :param orca_time_horizon: the ORCA agent's time horizon (s); None: the domain's default
+        (the evaluations' 1 s), and the configuration, so its cache key, stays the Fig. 3 one.
     """
     g = grid(mode)
+    env: dict[str, Any] = {"cases": "paper", "opponent": opponent}
+    if orca_time_horizon is not None:
+        env["orca_time_horizon"] = orca_time_horizon
     return SweepConfig(model, "collision-avoidance",
                        eps=tuple(g.eps if eps is None else eps),
                        perturbations=g.perturbations() if perturbations is None else perturbations,
                        seeds=g.seeds, episodes=g.episodes, sensor=sensor, method=method,
-                       p=math.inf, env={"cases": "paper", "opponent": opponent})
+                       p=math.inf, env=env)
 
 
 def with_unperturbed(frame: pd.DataFrame,
@@ -349,6 +356,14 @@ CARTPOLE_CLAIMS: dict[str, str] = {
                   "vector",
 }
 """The paper's CartPole claims (Sec. 5.2) and its motivation of a vector eps (Sec. 1), quoted."""
+
+
+UNPERTURBED_EPS = 0.1
+"""The eps at which "CARRL only marginally reduces the reward under no perturbations" is judged:
+the paper's Fig. 5 eps and where its "reward drops significantly for eps > ~0.1" begins. The
+rule (``carrl.paper.robustness_claims.fig3_claims``) has no threshold of its own: "marginally"
+is read against what the same paragraph calls drastic, the nominal DQN's reward loss under the
+strongest perturbations."""
 
 
 CARTPOLE_NUMBERS: dict[str, float] = {"nominal": 199.0, "noisy": 141.0, "carrl_paper": 180.0}

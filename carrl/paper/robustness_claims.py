@@ -18,6 +18,11 @@ Three choices make a false world come out "not reproduced":
   or fitting a line through it, makes the claim nearly automatic. "Strongest" compares the
   non-zero magnitudes; Fig. 4's linearity is judged on them, and the page says whether
   magnitude 0 lies on their line.
+- **No threshold chosen after the result.** "CARRL only marginally reduces the reward under no
+  perturbations" is read against what the same paragraph calls drastic: the reward CARRL gives
+  up at ``UNPERTURBED_EPS`` must lie below the nominal DQN's loss under each strongest
+  perturbation, both paired by episode (``paired_reward_loss``), so a CARRL that costs as much
+  as the attack comes out "not reproduced".
 - **A line, not a step.** Pearson's r cannot tell a line from one step on five points (a step
   from 0 to 0.05 in the middle of the FGST grid gives r = 0.87), so Fig. 4a also asks that the
   line fit the best eps at least as well as the best single step does.
@@ -37,14 +42,14 @@ from carrl.paper.claims import (
     Claim,
     Estimate,
     Judgement,
-    at_most,
     correlated,
     higher_than,
     largest,
     lower_than,
+    lower_than_all,
     uncorrelated,
 )
-from carrl.paper.protocol import CLAIMS, RobustnessGrid, with_unperturbed
+from carrl.paper.protocol import CLAIMS, UNPERTURBED_EPS, RobustnessGrid, with_unperturbed
 
 __all__ = [
     "CYCLE",
@@ -53,6 +58,7 @@ __all__ = [
     "fig3_claims",
     "fig4_claims",
     "line_beats_step",
+    "paired_reward_loss",
     "point",
     "split_episodes",
     "strongest_gain",
@@ -173,14 +179,45 @@ def _held_out(kind: str, m: float, choose: pd.DataFrame, judge: pd.DataFrame,
     return chosen, in_sample, point(judge, kind, m, 0.0), point(judge, kind, m, chosen)
 
 
-def fig3_claims(frame: pd.DataFrame, grid: RobustnessGrid, drop: Estimate, *,
+def paired_reward_loss(frame: pd.DataFrame, before: tuple[str, float, float],
+                       after: tuple[str, float, float], *, n_boot: int = 1000) -> Estimate:
+    """Reward at ``before`` minus at ``after`` (each ``(kind, magnitude, eps)``), paired by episode.
+
+    The points of a sweep play the same episodes (common random numbers), so the difference is
+    taken per ``(seed, episode)`` and its mean bootstrapped (``summarize``).
+
+    :param frame: sweep rows with ``perturbation``, ``magnitude``, ``eps``, ``seed``,
+        ``episode`` and ``reward``.
+    :param before: the point whose reward comes first.
+    :param after: the point whose reward is subtracted.
+    :param n_boot: bootstrap replicates.
+    """
+    check_rows(frame, ["perturbation", "magnitude", "eps", "seed", "episode", "reward"])
+
+    def rewards(where: tuple[str, float, float]) -> pd.Series:
+        kind, magnitude, eps = where
+        rows = frame[(frame["perturbation"] == kind) & np.isclose(frame["magnitude"], magnitude)
+                     & np.isclose(frame["eps"], eps)]
+        if rows.empty:
+            raise ValueError(f"no sweep rows at {kind} {magnitude:g}, eps {eps:g}")
+        return rows.set_index(["seed", "episode"])["reward"]
+
+    first, second = rewards(before), rewards(after)
+    if not first.index.sort_values().equals(second.index.sort_values()):
+        raise ValueError(f"{before} and {after} did not play the same episodes: cannot pair them")
+    loss = (first - second.reindex(first.index)).rename("loss").reset_index()
+    row = summarize(loss.assign(perturbation="paired"), by=("perturbation",),
+                    metrics=("loss",), n_boot=n_boot).iloc[0]
+    return Estimate.of(row, "loss")
+
+
+def fig3_claims(frame: pd.DataFrame, grid: RobustnessGrid, *,
                 n_boot: int = 1000) -> list[Claim]:
     """The Fig. 3 page's claims from the sweep's rows ``frame`` (its ``"none"`` rows included).
 
     :param frame: sweep rows (``perturbation``, ``magnitude``, ``eps``, ``seed``, ``episode`` and
         the outcome columns of ``carrl.experiments.stats.METRICS``).
     :param grid: the page's grid (its named and strongest magnitudes and largest eps).
-    :param drop: the unperturbed reward drop from eps = 0 to 0.1 m, paired by episode.
     :param n_boot: bootstrap replicates of every point's interval (``summarize``'s).
     """
     est = Estimate.of
@@ -225,10 +262,18 @@ def fig3_claims(frame: pd.DataFrame, grid: RobustnessGrid, drop: Estimate, *,
             judgement,
             f"collision reduction (best ε {held}) at the grid's strongest non-zero {kind} "
             "magnitude among its non-zero magnitudes"))
+    unperturbed = ("none", 0.0, 0.0)
+    drop = paired_reward_loss(frame, unperturbed, ("none", 0.0, UNPERTURBED_EPS), n_boot=n_boot)
+    drastic = {f"the nominal DQN's loss under {kind} {m:g} m": paired_reward_loss(
+        frame, unperturbed, (kind, m, 0.0), n_boot=n_boot) for kind, m in grid.strongest.items()}
     claims.append(Claim.judged(
         "Fig. 3b/d", CLAIMS["fig3_unperturbed"],
-        f"reward drop ε = 0 -> 0.1 m without perturbation: {drop.text()} (paired)",
-        at_most(drop, 0.05, 0.10), "unperturbed reward drop at ε = 0.1 m"))
+        f"reward CARRL gives up at ε = {UNPERTURBED_EPS:g} m without perturbation: "
+        f"{drop.text()}; " + "; ".join(f"{name}: {loss.text()}" for name, loss in drastic.items())
+        + " (all paired by episode)",
+        lower_than_all(drop, drastic),
+        f"CARRL's unperturbed reward loss at ε = {UNPERTURBED_EPS:g} m vs the nominal DQN's "
+        "loss under the strongest perturbations (the paragraph's \"drastically\")"))
     for kind, m in [("none", 0.0), *grid.strongest.items()]:
         chosen, in_sample, _, best = _held_out(kind, m, choose, judge, summary)
         last = point(judge, kind, m, eps_max)

@@ -127,7 +127,7 @@ def cartpole_bar(card: Mapping[str, Any]) -> list[str]:
 def collision_avoidance_bar(card: Mapping[str, Any]) -> list[str]:
     """Collision avoidance: a competent nominal agent, and FGST that CARRL counters.
 
-    :param card: the card (its JSON); its grid's FGST magnitude is the one judged.
+    :param card: the card (its JSON); its grid's FGST magnitude is the one reported.
     """
     evaluation = card["evaluation"]
     (eps_adv,) = evaluation["perturbations"]["fgst"]
@@ -136,7 +136,6 @@ def collision_avoidance_bar(card: Mapping[str, Any]) -> list[str]:
     coll = _mean(card, "none", 0, 0, "collided", paper)
     eps_values = evaluation["eps_values"]
     attacked = [_mean(card, "fgst", eps_adv, e, "collided") for e in eps_values]
-    falls = all(b <= a for a, b in zip(attacked, attacked[1:], strict=False))
     return [
         f"- No perturbation, {paper} (not blocked): goal rate {100 * goal:.1f} % (>= 90 %), "
         f"collision rate {100 * coll:.1f} % (<= 5 %): {_mark(goal >= 0.9 and coll <= 0.05)}.",
@@ -145,7 +144,8 @@ def collision_avoidance_bar(card: Mapping[str, Any]) -> list[str]:
         "- CARRL collision rate under that attack for eps = "
         + ", ".join(f"{e:g}" for e in eps_values) + ": "
         + ", ".join(f"{100 * a:.1f} %" for a in attacked)
-        + f"; falls with eps (paper Fig. 3): {_mark(falls and attacked[-1] < attacked[0])}.",
+        + ". Whether that reproduces the paper's \"collisions fall with eps\" is judged on the "
+        "Fig. 3 page, by its stated rule on the whole grid, and not again here.",
     ]
 
 

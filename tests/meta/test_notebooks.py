@@ -124,6 +124,14 @@ def check_03(numbers: dict, claims: list[dict], out: Path) -> None:
     crown = numbers["crown_vs_fastlin"]
     assert len(crown) == len(g.eps) * (1 + named)
     assert numbers["crown_nominal_identical"] is True
+    # ORCA at the training's 5 s horizon: only the episodes that meet ORCA can end differently.
+    horizon = numbers["orca_horizon"]
+    assert horizon["training_s"] == 5.0 and horizon["non_orca_identical"] is True
+    assert {r["episodes"] for r in horizon["points"]} == {"all", "meeting ORCA"}
+    for row in horizon["points"]:
+        assert row["collided_diff_lo"] <= row["collided_diff_mean"] <= row["collided_diff_hi"]
+        if row["eps"] == 0 and row["perturbation"] == "none" and row["episodes"] == "all":
+            assert row["n"] == per_point
     for row in crown:
         if row["eps"] == 0:
             assert row["diff_mean"] == row["changed_mean"] == 0

@@ -30,6 +30,7 @@ from carrl.paper.claims import (
     increasing,
     largest,
     lower_than,
+    lower_than_all,
     matches_paper,
     rank_correlated,
 )
@@ -40,6 +41,7 @@ from carrl.paper.robustness_claims import (
     fig3_claims,
     fig4_claims,
     line_beats_step,
+    paired_reward_loss,
     point,
     split_episodes,
     strongest_gain,
@@ -53,7 +55,6 @@ GRID = RobustnessGrid(eps=(0.0, 0.05, 0.1, 0.2, 0.4), fgst=FGST, uniform=UNIFORM
                       episodes=EPISODES, comparison_eps=(0.0, 0.1))
 U = (np.arange(EPISODES) * 0.6180339887498949) % 1.0  # each episode's fixed quantile
 V = (np.arange(EPISODES) * 0.7548776662466927) % 1.0  # a second one, for timeouts
-NO_DROP = Estimate.exact(0.0)
 N_BOOT = 200  # bootstrap replicates: enough for these worlds' wide margins
 
 
@@ -107,14 +108,14 @@ def no_effect(kind, m, eps):
 
 
 def test_the_true_world_is_reproduced() -> None:
-    got = verdicts(fig3_claims(world(works, runs_away), GRID, NO_DROP, n_boot=N_BOOT))
+    got = verdicts(fig3_claims(world(works, runs_away), GRID, n_boot=N_BOOT))
     assert got == {key: [REPRODUCED] * len(v) for key, v in got.items()}
     assert len(got["fig3_collisions"]) == len(got["fig3_reward"]) == 4
     assert len(got["fig3_strongest"]) == 2 and len(got["fig3_runs_away"]) == 3
 
 
 def test_a_world_where_carrl_has_no_effect_is_not_reproduced() -> None:
-    got = verdicts(fig3_claims(world(no_effect), GRID, NO_DROP, n_boot=N_BOOT))
+    got = verdicts(fig3_claims(world(no_effect), GRID, n_boot=N_BOOT))
     for key in ("fig3_collisions", "fig3_reward", "fig3_strongest", "fig3_runs_away"):
         assert got[key] == [NOT] * len(got[key]), key
     # What is true there stays true: the perturbation hurts, and CARRL costs nothing.
@@ -123,14 +124,52 @@ def test_a_world_where_carrl_has_no_effect_is_not_reproduced() -> None:
 
 
 def test_a_world_where_the_perturbation_does_not_hurt_is_not_reproduced() -> None:
-    got = verdicts(fig3_claims(world(lambda kind, m, eps: 0.05), GRID, NO_DROP, n_boot=N_BOOT))
+    got = verdicts(fig3_claims(world(lambda kind, m, eps: 0.05), GRID, n_boot=N_BOOT))
     assert got["fig3_nominal"] == [NOT, NOT]
 
 
-def test_a_large_unperturbed_drop_is_not_reproduced() -> None:
-    drop = Estimate(0.2, 0.15, 0.25)
-    got = verdicts(fig3_claims(world(works, runs_away), GRID, drop, n_boot=N_BOOT))
+def carrl_costs(unperturbed_collisions: float):
+    """``works``, but CARRL at eps >= 0.1 collides at this rate without any perturbation."""
+    def collide(kind, m, eps):
+        if kind == "none" and eps >= 0.1:
+            return unperturbed_collisions
+        return works(kind, m, eps)
+    return collide
+
+
+def test_an_unperturbed_loss_as_large_as_the_attacks_is_not_reproduced() -> None:
+    # FGST 0.23 m (GRID.strongest) costs the nominal DQN 0.05 -> 0.395 collisions; CARRL more
+    got = verdicts(fig3_claims(world(carrl_costs(0.45)), GRID, n_boot=N_BOOT))
     assert got["fig3_unperturbed"] == [NOT]
+    # a little less than the attack costs, inside its interval: partly
+    got = verdicts(fig3_claims(world(carrl_costs(0.35)), GRID, n_boot=N_BOOT))
+    assert got["fig3_unperturbed"] == [PARTLY]
+
+
+def test_the_unperturbed_rule_has_no_threshold_of_its_own() -> None:
+    # Perturbations that cost nothing, CARRL a little (0.03 in reward): the old fixed threshold
+    # at_most(drop, 0.05, 0.10) said "reproduced"; against what the attacks cost, it is not.
+    frame = world(lambda kind, m, eps: 0.05 + (0.024 if kind == "none" and eps >= 0.1 else 0))
+    got = verdicts(fig3_claims(frame, GRID, n_boot=N_BOOT))
+    assert got["fig3_unperturbed"] == [NOT]
+    drop = paired_reward_loss(frame, ("none", 0.0, 0.0), ("none", 0.0, 0.1), n_boot=N_BOOT)
+    assert drop.mean == pytest.approx(0.025 * 1.25, abs=0.01)
+    assert at_most(drop, 0.05, 0.10).verdict == REPRODUCED
+
+
+def test_paired_reward_loss_pairs_episodes_and_refuses_unpaired_points() -> None:
+    frame = world(works)
+    loss = paired_reward_loss(frame, ("none", 0.0, 0.0), ("fgst", 0.3, 0.0), n_boot=N_BOOT)
+    rows = frame[frame["eps"] == 0.0]
+    expect = (rows[rows["perturbation"] == "none"]["reward"].to_numpy()
+              - rows[(rows["perturbation"] == "fgst") & (rows["magnitude"] == 0.3)]["reward"]
+              .to_numpy()).mean()
+    assert loss.mean == pytest.approx(expect, rel=1e-12)
+    short = frame.drop(frame[(frame["perturbation"] == "fgst") & (frame["episode"] == 3)].index)
+    with pytest.raises(ValueError, match="same episodes"):
+        paired_reward_loss(short, ("none", 0.0, 0.0), ("fgst", 0.3, 0.0))
+    with pytest.raises(ValueError, match="no sweep rows"):
+        paired_reward_loss(frame, ("none", 0.0, 0.0), ("pgd", 0.3, 0.0))
 
 
 def winners_curse(frame: pd.DataFrame, k: int = 8) -> pd.DataFrame:
@@ -171,7 +210,7 @@ def test_the_best_eps_is_judged_on_other_episodes_than_it_is_chosen_on() -> None
         old = higher_than(Estimate.of(best, "reward"),
                           Estimate.of(point(summary, kind, m, 0.0), "reward"))
         assert old.verdict == PARTLY  # ... and the old rule called that a rise
-    got = verdicts(fig3_claims(frame, GRID, NO_DROP, n_boot=N_BOOT))
+    got = verdicts(fig3_claims(frame, GRID, n_boot=N_BOOT))
     assert got["fig3_reward"] == [NOT] * 4
 
 
@@ -211,7 +250,7 @@ def test_strongest_compares_non_zero_magnitudes_only() -> None:
         assert all(abs(g - gains[m]) < 0.05 for m, g in with_zero.items() if m > 0)
         assert largest(with_zero, max(with_zero)).verdict == PARTLY
         assert point(summary, kind, 0.0, 0.0)["collided_mean"] == pytest.approx(0.05, abs=0.01)
-    got = verdicts(fig3_claims(world(shrinking_gain), GRID, NO_DROP, n_boot=N_BOOT))
+    got = verdicts(fig3_claims(world(shrinking_gain), GRID, n_boot=N_BOOT))
     assert got["fig3_strongest"] == [NOT, NOT]
 
 
@@ -219,7 +258,7 @@ def test_strongest_needs_two_non_zero_magnitudes() -> None:
     small = RobustnessGrid(eps=(0.0, 0.1), fgst=(0.23,), uniform=(0.55,), named_fgst=(0.23,),
                            named_uniform=(0.55,), seeds=(0,), episodes=EPISODES,
                            comparison_eps=(0.0, 0.1))
-    got = verdicts(fig3_claims(world(works, grid=small), small, NO_DROP, n_boot=N_BOOT))
+    got = verdicts(fig3_claims(world(works, grid=small), small, n_boot=N_BOOT))
     assert got["fig3_strongest"] == [NOT, NOT]
 
 
@@ -382,3 +421,15 @@ def test_a_paper_number_is_checked_as_a_number() -> None:
         matches_paper(edge, 141, -1, lower_than(edge, nominal))
     with pytest.raises(TypeError, match="Judgement"):
         matches_paper(edge, 141, 0.5, "reproduced")
+
+
+def test_lower_than_all_takes_the_weakest_verdict() -> None:
+    far, near = E(0.5, 0.45, 0.55), E(0.12, 0.08, 0.16)
+    assert lower_than_all(E(0.0, -0.02, 0.02), {"a": far, "b": far}).verdict == REPRODUCED
+    assert lower_than_all(E(0.1, 0.06, 0.14), {"a": far, "b": near}).verdict == PARTLY
+    assert lower_than_all(E(0.2, 0.16, 0.24), {"a": far, "b": near}).verdict == NOT
+    assert "below each of a, b" in lower_than_all(E.exact(0.0), {"a": far, "b": far}).rule
+    with pytest.raises(ValueError, match="at least one reference"):
+        lower_than_all(E.exact(0.0), {})
+    with pytest.raises(TypeError, match="must be an Estimate"):
+        lower_than_all(E.exact(0.0), {"a": 0.5})
