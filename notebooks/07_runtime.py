@@ -47,8 +47,10 @@ import numpy as np
 import pandas as pd
 import torch
 from IPython.display import Markdown, display
+from threadpoolctl import threadpool_limits
 
 from carrl.certify import TECHNIQUES as BOUND_METHODS
+from carrl.certify import prepare
 from carrl.certify.ball import Ball
 from carrl.certify.network import linear_relu_layers, q_network
 from carrl.domains.collision_avoidance import (
@@ -65,6 +67,7 @@ from carrl.policy import CARRLPolicy
 
 check_mode(mode)
 torch.set_num_threads(1)
+threadpool_limits(limits=1)  # numpy's BLAS on one thread too, like torch: one core per decision
 repeats = {"smoke": {1: 5, 1024: 2}, "quick": {1: 300, 1024: 30},
            "full": {1: 2000, 1024: 200}}[mode]
 net = q_network(load_model(model_name)).eval()
@@ -104,6 +107,8 @@ def median_ms(fn, repeats: int) -> float:
 
 
 # %%
+NUMPY_FORWARD = "nominal forward in numpy (the bounds' arithmetic)"
+prepared = prepare(net)  # the bounds' snapshot of the weights; its forward pass is numpy's
 LABELS = {"fast-lin": "Fast-Lin, all actions (paper's bounds)",
           "crown": "CROWN, all actions (ours)", "ibp": "IBP, all actions (ours)"}
 rows = []
@@ -111,7 +116,8 @@ for batch in (1, 1024):
     obs_np = observations[:batch]
     obs = torch.as_tensor(obs_np)
     ball = Ball(obs_np, SENSED_POSITION.radius(obs_np, eps, math.inf))
-    candidates = {"nominal forward": lambda obs=obs: net(obs)}
+    candidates = {"nominal forward": lambda obs=obs: net(obs),
+                  NUMPY_FORWARD: lambda obs=obs_np: prepared.forward(obs)}
     for method, label in LABELS.items():
         candidates[label] = lambda ball=ball, fn=BOUND_METHODS[method]: fn(net, ball)
     candidates["Fast-Lin, 11 queries (paper's way)"] = lambda ball=ball: [
@@ -136,6 +142,14 @@ timing_table["batch 1024: us per observation"] = 1e3 * timing_table.iloc[:, 1] /
 display(table(timing_table.rename_axis("computation"),
               digits={c: 1 if "x nominal" in c else 3 for c in timing_table.columns},
               index=True))
+numpy_ratio = {batch: timing_table.loc[NUMPY_FORWARD].iloc[i] / nominal[batch]
+               for i, batch in enumerate((1, 1024))}
+display(Markdown(
+    "The ratios are to torch's forward pass (what SB3's `predict` runs), while the bounds run "
+    "in numpy. The same forward pass in numpy, on the bounds' snapshot of the weights, takes "
+    f"**{numpy_ratio[1]:.2f}x** torch's time at batch 1 and **{numpy_ratio[1024]:.2f}x** at "
+    "batch 1024: that much of every ratio above is the two libraries' overhead per call, not "
+    "the bounds' work."))
 
 # %% [markdown]
 # ## Compared with the paper
@@ -225,7 +239,8 @@ display(Markdown(claims_markdown(claims[-1:])))
 # %%
 record = write_record(out_dir, "07_runtime", {
     "timings": timings, "pass_ratio": pass_ratio, "decision_ratio": decision_ratio,
-    "queries_ratio": queries_ratio, "sizes": sizes, "size_exponent": exponent}, claims)
+    "queries_ratio": queries_ratio, "sizes": sizes, "size_exponent": exponent,
+    "numpy_forward_ratio": {f"batch {b}": r for b, r in numpy_ratio.items()}}, claims)
 
 # %% [markdown]
 # Key numbers of this page, as the test suite checks them (JSON):

@@ -260,7 +260,7 @@ def check_06(numbers: dict, claims: list[dict], out: Path) -> None:
 def check_07(numbers: dict, claims: list[dict], out: Path) -> None:
     timings = numbers["timings"]
     assert {row["batch"] for row in timings} == {1, 1024}
-    assert len(timings) == 2 * 6 and all(row["ms"] > 0 for row in timings)
+    assert len(timings) == 2 * 7 and all(row["ms"] > 0 for row in timings)
     ms = {(row["what"], row["batch"]): row["ms"] for row in timings}
     for batch in (1, 1024):  # bounds cost more than the nominal pass they bound
         assert ms["Fast-Lin, all actions (paper's bounds)", batch] > ms["nominal forward", batch]
