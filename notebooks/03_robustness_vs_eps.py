@@ -52,7 +52,7 @@ import pandas as pd
 import torch
 from IPython.display import Markdown, display
 
-from carrl.domains.collision_avoidance import MIXED_CYCLE
+from carrl.domains.collision_avoidance import MIXED_CYCLE, PAPER_LITERAL, SENSED_POSITION
 from carrl.experiments.stats import summarize
 from carrl.experiments.sweep import sweep
 from carrl.figures import interval_table, save_figure, table
@@ -78,9 +78,9 @@ summary = with_unperturbed(summarize(df))
 summary_nb = with_unperturbed(summarize(df[~df["blocked"]]))
 blocked = df.groupby(POINT)["blocked"].sum()
 per_point = df.groupby(POINT).size()
-paper_column = paper_label({"model": model_name, "seeds": len(GRID.seeds),
-                            "episodes": GRID.episodes, "opponent": opponent,
-                            "method": config.method, "cases": "paper"})
+setting = {"model": model_name, "seeds": len(GRID.seeds), "episodes": GRID.episodes,
+           "opponent": opponent, "method": config.method, "cases": "paper"}
+paper_column = paper_label({**setting, "sensor": SENSED_POSITION.name})
 display(Markdown(
     f"{len(df):,} episodes ({mode} mode): {len(GRID.eps)} values of ε x "
     f"{len(config.perturbations)} perturbations (none, FGST {list(GRID.fgst)} m, noise "
@@ -170,6 +170,40 @@ display(Markdown(claims_markdown(
     claims, paper_column, {"verdict without blocked": [c.verdict for c in claims_nb]})
     + ("" if mode == "full" else f"\n\n({mode} mode: few episodes per point, so wide "
        "intervals; the paper's protocol is `mode = \"full\"`.)")))
+
+# %% [markdown]
+# ## The paper-literal column: ε on the position only
+#
+# The paper: "ε is here non-zero for position and zero for other inputs". Taken literally, the
+# ball leaves the gap `dist_to_other` as sensed, although the perturbation moves it with the
+# position (`carrl.domains.collision_avoidance.PAPER_LITERAL`): the same sweep, every ε of the
+# grid, with that ball, and the same claims by the same rules. Only this column is the paper's
+# setting; ours (above) covers the gap by √2 ε, which the literal ball misses, so its bounds
+# certify nothing where the gap moved. At ε = 0 both are the nominal DQN (checked, episode by
+# episode).
+
+# %%
+literal = sweep(fig3_config(mode, model_name, opponent=opponent, sensor=PAPER_LITERAL.name),
+                n_jobs=n_jobs, progress=False)
+summary_literal = with_unperturbed(summarize(literal))
+nominal_rows = [f[f["eps"] == 0].sort_values([*POINT, "seed", "episode"]).reset_index(drop=True)
+                for f in (df, literal)]
+literal_nominal_same = all(nominal_rows[0][c].equals(nominal_rows[1][c])
+                           for c in ("collided", "reached_goal", "steps", "reward"))
+if not literal_nominal_same:
+    raise RuntimeError("at eps = 0 the paper-literal sweep must repeat the nominal episodes")
+fig = robustness_vs_eps(summary_literal, ("fgst", "uniform"), ("collided", "reward"))
+save_figure(fig, out_dir, "03_fig3_paper_literal")
+fig
+
+# %%
+literal_numbers = key_numbers(summary_literal).set_index(["perturbation", "magnitude (m)"])
+display(table(literal_numbers, digits={c: 1 if "%" in c else 2 if "ε" in c else 3
+                                       for c in literal_numbers.columns}, index=True))
+claims_literal = fig3_claims(literal, GRID)
+display(Markdown(claims_markdown(
+    claims_literal, paper_label({**setting, "sensor": PAPER_LITERAL.name}),
+    {"verdict, our ball (above)": [c.verdict for c in claims]})))
 
 # %% [markdown]
 # ## Our extension: CROWN bounds beside Fast-Lin
@@ -365,6 +399,10 @@ record = write_record(out_dir, "03_robustness_vs_eps", {
                                                 "collided_diff_lo", "collided_diff_hi",
                                                 "reward_diff_mean"]]},
     "claims_without_blocked": [c.verdict for c in claims_nb],
+    "paper_literal": {"nominal_identical": literal_nominal_same,
+                      "curves": summary_literal[[*POINT, "n", "collided_mean", "reward_mean"]],
+                      "key_numbers": literal_numbers.reset_index(),
+                      "claims": [{"verdict": c.verdict, "ours": c.ours} for c in claims_literal]},
     "paper_column": paper_column,
 }, claims)
 

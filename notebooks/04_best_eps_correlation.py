@@ -50,6 +50,7 @@ import pandas as pd
 import torch
 from IPython.display import Markdown, display
 
+from carrl.domains.collision_avoidance import PAPER_LITERAL, SENSED_POSITION
 from carrl.experiments.stats import best_eps_bootstrap
 from carrl.experiments.sweep import sweep
 from carrl.figures import save_figure, table
@@ -72,9 +73,9 @@ df = sweep(config, n_jobs=n_jobs, progress=False)
 frame = with_unperturbed(df)
 best = best_eps_bootstrap(frame, n_boot=n_boot, seed=0)
 best_nb = best_eps_bootstrap(frame[~frame["blocked"]], n_boot=n_boot, seed=0)
-paper_column = paper_label({"model": model_name, "seeds": len(GRID.seeds),
-                            "episodes": GRID.episodes, "opponent": opponent,
-                            "method": config.method, "cases": "paper"})
+setting = {"model": model_name, "seeds": len(GRID.seeds), "episodes": GRID.episodes,
+           "opponent": opponent, "method": config.method, "cases": "paper"}
+paper_column = paper_label({**setting, "sensor": SENSED_POSITION.name})
 
 # %% [markdown]
 # ## Fig. 4: best ε vs perturbation magnitude (Fast-Lin)
@@ -119,6 +120,28 @@ display(Markdown(
        "; the paper's protocol is `mode = \"full\"`: fewer episodes give wider intervals).")
     + " The argmax of a noisy reward curve is itself noisy: see the intervals of the best ε."))
 
+# %% [markdown]
+# ## The paper-literal column: ε on the position only
+#
+# The same from the Fig. 3 page's paper-literal sweep (ε on `p_par, p_orth`, nothing on the gap
+# the perturbation moves with them; read from the sweep cache): only this column is the paper's
+# setting.
+
+# %%
+literal = sweep(fig3_config(mode, model_name, opponent=opponent, sensor=PAPER_LITERAL.name),
+                n_jobs=n_jobs, progress=False)
+best_literal = best_eps_bootstrap(with_unperturbed(literal), n_boot=n_boot, seed=0)
+fig = best_eps_vs_magnitude(best_literal.table, ("fgst", "uniform"))
+save_figure(fig, out_dir, "04_fig4_paper_literal")
+fig
+
+# %%
+display(table(best_literal.table, BEST_LABELS, digits={"magnitude (m)": 2, "best ε (m)": 3}))
+claims_literal, r_literal = fig4_claims(literal, n_boot=n_boot, seed=0)
+display(Markdown(claims_markdown(
+    claims_literal, paper_label({**setting, "sensor": PAPER_LITERAL.name}),
+    {"verdict, our ball (above)": [c.verdict for c in claims]})))
+
 # %%
 record = write_record(out_dir, "04_best_eps_correlation", {
     "mode": mode,
@@ -131,6 +154,10 @@ record = write_record(out_dir, "04_best_eps_correlation", {
     "correlation_nonzero": r_nonzero.astype(object).where(r_nonzero.notna(), None),
     "claims_without_blocked": [c.verdict for c in claims_nb],
     "paper_column": paper_column,
+    "paper_literal": {"best_eps": best_literal.table,
+                      "correlation_nonzero": r_literal.astype(object).where(r_literal.notna(),
+                                                                           None),
+                      "claims": [{"verdict": c.verdict, "ours": c.ours} for c in claims_literal]},
 }, claims)
 
 # %% [markdown]

@@ -86,7 +86,8 @@ if eps6.ndim != 1 or len(eps6) < 2 or eps6[0] != 0 or np.any(np.diff(eps6) <= 0)
 model = load_model(model_name)
 recordings = Path(out_dir) / "recordings"
 paper_column = paper_label({"model": model_name, "sigma_fig5": sigma, "eps_fig5": eps_fig5,
-                            "eps_fig6": tuple(eps_fig6), "radius": radius})
+                            "eps_fig6": tuple(eps_fig6), "radius": radius,
+                            "sensor": SENSED_POSITION.name})
 
 
 canonical = SWAPS.canonical(radius)

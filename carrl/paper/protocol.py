@@ -30,15 +30,15 @@ from carrl.experiments.sweep import SweepConfig
 __all__ = [
     "CARTPOLE_CLAIMS",
     "CARTPOLE_NUMBERS",
-    "CARTPOLE_SOLVED",
-    "UNPERTURBED_EPS",
     "CARTPOLE_SETTING",
+    "CARTPOLE_SOLVED",
     "CLAIMS",
     "MODES",
     "PAPER_PRECISION",
     "PAPER_SETTING",
     "RobustnessGrid",
     "SwapProtocol",
+    "UNPERTURBED_EPS",
     "check_mode",
     "fig3_config",
     "grid",
@@ -252,14 +252,16 @@ PAPER_SETTING: dict[str, Any] = {
     "opponent": "mixed",
     "method": "fast-lin",
     "p": math.inf,
-    "sensor": "sensed-position",
+    "sensor": "paper-literal",
     "sigma_fig5": 0.4,
     "eps_fig5": 0.1,
     "eps_fig6": (0.0, 0.1, 0.2, 0.3, 0.4, 1.0),
     "radius": 0.5,
 }
-"""The paper's setting as the pages' parameters (the model: the network CARRL defends; the sensor
-model is our reading of "the other agent's position" being perturbed)."""
+"""The paper's setting as the pages' parameters (the model: the network CARRL defends). The
+sensor is the paper's words taken literally (``PAPER_LITERAL``: eps on the position, zero on the
+gap); our default, ``sensed-position``, also covers the gap the position moves, so a page that
+runs it must not call its column "paper"."""
 
 
 CARTPOLE_SETTING: dict[str, Any] = {

@@ -124,6 +124,15 @@ def check_03(numbers: dict, claims: list[dict], out: Path) -> None:
     crown = numbers["crown_vs_fastlin"]
     assert len(crown) == len(g.eps) * (1 + named)
     assert numbers["crown_nominal_identical"] is True
+    # The paper-literal ball: the same grid and claims; at eps = 0 the same nominal episodes.
+    literal = numbers["paper_literal"]
+    assert literal["nominal_identical"] is True
+    assert len(literal["curves"]) == len(curves) and len(literal["claims"]) == len(claims)
+    for row in literal["curves"]:
+        if row["eps"] == 0:
+            (ours,) = _rows(numbers, "curves", perturbation=row["perturbation"],
+                            magnitude=row["magnitude"], eps=0.0)
+            assert row["collided_mean"] == ours["collided_mean"]
     # ORCA at the training's 5 s horizon: only the episodes that meet ORCA can end differently.
     horizon = numbers["orca_horizon"]
     assert horizon["training_s"] == 5.0 and horizon["non_orca_identical"] is True
@@ -158,7 +167,9 @@ def check_03(numbers: dict, claims: list[dict], out: Path) -> None:
                             eps=row["ε (m)"])
             assert row["collisions %"] == pytest.approx(100 * fig3["collided_mean"])
     assert numbers["paper_column"].startswith("paper (for another setting")  # smoke != paper
+    assert "sensor = 'sensed-position' (paper: 'paper-literal')" in numbers["paper_column"]
     assert (out / "figures" / "03_fig3_robustness_vs_eps.png").is_file()
+    assert (out / "figures" / "03_fig3_paper_literal.png").is_file()
     assert (out / "figures" / "03_pgd_robustness_vs_eps.png").is_file()
 
 
@@ -178,6 +189,9 @@ def check_04(numbers: dict, claims: list[dict], out: Path) -> None:
         assert -1 <= row["r_lo"] <= row["r"] <= row["r_hi"] <= 1
         assert row["magnitudes"] >= 2
     _check_claims(claims, 2)
+    literal = numbers["paper_literal"]  # the paper-literal ball: the same table and claims
+    assert len(literal["best_eps"]) == len(best) and len(literal["claims"]) == 2
+    assert all(row["best_eps"] in g.eps for row in literal["best_eps"])
     # The claims judge the non-zero magnitudes only (smoke: one each, so nothing to correlate).
     nonzero = {row["perturbation"]: row for row in numbers["correlation_nonzero"]}
     for kind, claim in zip(("fgst", "uniform"), claims, strict=True):

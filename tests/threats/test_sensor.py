@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from carrl.domains.collision_avoidance import SENSED_POSITION
+from carrl.certify import Ball
+from carrl.domains.collision_avoidance import PAPER_LITERAL, SENSED_POSITION, SENSORS
 from carrl.threats.sensor import DirectSensor
 
 SENSOR = DirectSensor("test", 5, (1, 3), scale=(1.0, 2.0))
@@ -44,3 +45,17 @@ def test_the_sensed_position_covers_the_gap(p: float, factor: float) -> None:
     gap = math.hypot(0.1, 0.1) if p == math.inf else factor * 0.1
     assert radius[10] == pytest.approx(gap)
     assert np.count_nonzero(radius) == 3
+
+
+def test_the_paper_literal_ball_leaves_the_gap_out_and_misses_the_true_state() -> None:
+    true = np.zeros((1, 11))
+    true[0, 4:6], true[0, 10] = [2.0, 1.0], math.hypot(2.0, 1.0) - 1.0
+    delta = np.array([[0.1, -0.1]])
+    sensed = SENSED_POSITION.observe_np(true, delta)
+    np.testing.assert_array_equal(PAPER_LITERAL.observe_np(true, delta), sensed)
+    ours, literal = (s.radius(sensed, 0.1, math.inf) for s in (SENSED_POSITION, PAPER_LITERAL))
+    np.testing.assert_array_equal(literal[:, 4:6], ours[:, 4:6])
+    assert literal[0, 10] == 0 and ours[0, 10] > 0
+    assert Ball(sensed, ours, math.inf).contains(true).all()
+    assert not Ball(sensed, literal, math.inf).contains(true).any()  # the gap moved, unseen
+    assert list(SENSORS)[:2] == ["sensed-position", "paper-literal"]  # the default first

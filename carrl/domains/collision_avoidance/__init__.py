@@ -57,7 +57,7 @@ from .opponents import (
 )
 from .opponents.basic import ORCA_TIME_HORIZON
 from .opponents.ga3c import WEIGHTS_PATH as GA3C_WEIGHTS
-from .sensor import INDEPENDENT_GAP, POSITION_ONLY, SENSED_POSITION, SENSORS
+from .sensor import INDEPENDENT_GAP, PAPER_LITERAL, POSITION_ONLY, SENSED_POSITION, SENSORS
 
 ENV_ID = ENV_IDS["collision-avoidance"]
 """The gymnasium id of the single env (registered by ``import carrl``)."""
@@ -76,6 +76,7 @@ __all__ = [
     "OBS_NAMES",
     "OPPONENTS",
     "OTHER_POSITION",
+    "PAPER_LITERAL",
     "POSITION_ONLY",
     "RL_SPEED",
     "SENSED_POSITION",

@@ -15,6 +15,12 @@ lies in the L_inf box of radii ``(eps_par, eps_orth, sqrt(eps_par^2 + eps_orth^2
 ``2`` times the L_inf ones on the position and ``sqrt(2) max(eps)`` and ``2 max(eps)`` on the gap
 (``SensedPosition.radius`` derives each; the tests check containment by sampling and attacking).
 
+``PAPER_LITERAL`` is the paper's words taken literally ("eps is here non-zero for position and
+zero for other inputs"): the same perturbation as ``SENSED_POSITION``, but CARRL's ball is eps on
+``p_par, p_orth`` and zero on the gap. Its ball misses true states whose gap differs from the
+observed one (by up to ``sqrt(2) eps``), so its bounds certify nothing there; the Fig. 3 and
+Fig. 4 pages run it beside ours as the paper-literal column.
+
 Two other models stay available, by name, for the comparison on the Fig. 3 page only:
 ``POSITION_ONLY`` moves ``p_par, p_orth`` and leaves the gap true (an observation no sensor could
 produce: the gap then tells the network the true distance), and ``INDEPENDENT_GAP`` moves all
@@ -32,7 +38,8 @@ from carrl.threats.sensor import DirectSensor, Sensor, as_delta
 
 from .dynamics import OBS_NAMES, OTHER_POSITION
 
-__all__ = ["INDEPENDENT_GAP", "POSITION_ONLY", "SENSED_POSITION", "SENSORS", "SensedPosition"]
+__all__ = ["INDEPENDENT_GAP", "PAPER_LITERAL", "POSITION_ONLY", "SENSED_POSITION", "SENSORS",
+           "PaperLiteral", "SensedPosition"]
 
 _GAP = OBS_NAMES.index("dist_to_other")
 _PAR, _ORTH = OTHER_POSITION
@@ -82,11 +89,34 @@ class SensedPosition(Sensor):
         return out
 
 
+class PaperLiteral(SensedPosition):
+    """``SensedPosition``'s perturbation with the paper's literal ball: nothing on the gap.
+
+    ``observe`` is ``SensedPosition``'s (the gap follows the sensed position); the ball is eps on
+    ``p_par, p_orth`` only (module docstring: it does not contain every true state).
+    """
+
+    name = "paper-literal"
+
+    def checked_radius(self, obs: np.ndarray, errors: np.ndarray, p: float) -> np.ndarray:
+        """``SensedPosition``'s radii on entries 4 and 5, zero on the gap and elsewhere.
+
+        :param obs: ``(B, 11)`` observations (only their number is used).
+        :param errors: ``(1 or B, 2)`` error radii (m) from ``errors``.
+        :param p: the error's norm: 1, 2 or inf.
+        """
+        out = super().checked_radius(obs, errors, p)
+        out[:, _GAP] = 0.0
+        return out
+
+
 SENSED_POSITION = SensedPosition()
 """The perturbation model of the collision-avoidance domain (module docstring)."""
 POSITION_ONLY = DirectSensor("position-only", len(OBS_NAMES), OTHER_POSITION)
 """Comparison only: ``p_par, p_orth`` move, the gap stays true (not a physical sensor)."""
 INDEPENDENT_GAP = DirectSensor("independent-gap", len(OBS_NAMES), (*OTHER_POSITION, _GAP))
 """Comparison only: ``p_par, p_orth`` and the gap move by independent errors."""
-SENSORS = {s.name: s for s in (SENSED_POSITION, POSITION_ONLY, INDEPENDENT_GAP)}
+PAPER_LITERAL = PaperLiteral()
+"""The paper-literal column: ``SENSED_POSITION``'s perturbation, a ball with nothing on the gap."""
+SENSORS = {s.name: s for s in (SENSED_POSITION, PAPER_LITERAL, POSITION_ONLY, INDEPENDENT_GAP)}
 """The collision-avoidance sensor models by name (the default first)."""
