@@ -27,6 +27,7 @@ certified for the exact Q-values.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -40,8 +41,8 @@ from carrl.certify.rounding import gamma
 from carrl.certify.techniques import KERNELS, check_method
 from carrl.threats.sensor import DirectSensor, Sensor
 
-__all__ = ["DTYPES", "CARRLPolicy", "Decision", "certified_actions", "forward_margin",
-           "solution_certificate"]
+__all__ = ["DTYPES", "CARRLPolicy", "Decision", "ObservationTransform", "TransformedDQN",
+           "certified_actions", "forward_margin", "solution_certificate"]
 
 
 DTYPES = (torch.float32, torch.float64)
@@ -289,3 +290,49 @@ class CARRLPolicy:
         dtype = "" if self.dtype == torch.float64 else f", dtype={self.dtype}"
         return (f"CARRLPolicy(eps={self.eps.tolist()}{sensor}, p={self.p:g}, "
                 f"method={self.method!r}{dtype})")
+
+
+ObservationTransform = Callable[[np.ndarray, np.ndarray, float], np.ndarray]
+"""``transform(obs, errors, p) -> obs'``: what a baseline shows the DQN instead of ``obs``
+``(B, n)``, given the checked sensor errors ``(1 or B, k)`` and their norm ``p``."""
+
+
+class TransformedDQN(CARRLPolicy):
+    """A baseline defence: the nominal DQN acting on a transformed observation, no bounds.
+
+    Why a ``CARRLPolicy``: the sweeps, the episode runner and ``predict`` then treat it as they
+    treat CARRL (the same ``eps``, sensor and checks), so the two are compared on the same
+    episodes. ``transform`` is the domain's (e.g. collision avoidance's inflated radius, Fig.
+    1's "simply inflating the obstacle radius"); each decision is the argmax of the Q-values
+    of ``transform(obs, errors, p)``, with the nominal path's rounding margin and certificates.
+
+    :param model: as ``CARRLPolicy``'s.
+    :param transform: the observation the DQN is shown (``ObservationTransform``).
+    :param eps: the sensor error the transform is given (as ``CARRLPolicy``'s).
+    :param name: the baseline's name, for ``repr``.
+    :param kwargs: ``sensor``, ``p``, ``method`` (unused: no bounds), ``dtype``.
+    """
+
+    def __init__(self, model: Any, transform: ObservationTransform, eps: Any = 0.0, *,
+                 name: str = "transformed", **kwargs: Any) -> None:
+        super().__init__(model, eps, **kwargs)
+        if not callable(transform):
+            raise TypeError(f"transform must be callable, got {type(transform).__name__}")
+        self.transform = transform
+        self.name = name
+
+    def decide_checked(self, obs: Any, errors: np.ndarray) -> Decision:
+        """The nominal decision on ``transform(obs, errors, p)`` (see the class docstring).
+
+        :param obs: ``(B, n)`` observations.
+        :param errors: the checked sensor errors ``(1 or B, k)``.
+        """
+        s = np.asarray(obs, dtype=np.float64)
+        shown = np.asarray(self.transform(s, errors, self.p), dtype=np.float64)
+        if shown.shape != s.shape:
+            raise ValueError(f"the {self.name} transform returned shape {shown.shape} for "
+                             f"observations of shape {s.shape}")
+        return super().decide_checked(shown, np.zeros((1, errors.shape[1])))
+
+    def __repr__(self) -> str:
+        return f"TransformedDQN({self.name!r}, eps={self.eps.tolist()}, p={self.p:g})"

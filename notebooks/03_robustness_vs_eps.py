@@ -56,9 +56,10 @@ from carrl.domains.collision_avoidance import MIXED_CYCLE, PAPER_LITERAL, SENSED
 from carrl.experiments.stats import summarize
 from carrl.experiments.sweep import sweep
 from carrl.figures import interval_table, save_figure, table
-from carrl.paper.claims import claims_markdown, write_record
+from carrl.paper.claims import Claim, claims_markdown, differs_beyond_chance, write_record
 from carrl.paper.figures import robustness_vs_eps
 from carrl.paper.protocol import (
+    CLAIMS,
     check_mode,
     fig3_config,
     grid,
@@ -258,6 +259,64 @@ if len(separated):
         c: 1 if "%" in c or "pp" in c else 2 for c in crown_table.select_dtypes("number").columns}))
 
 # %% [markdown]
+# ## Fig. 1's contrast: CARRL vs inflating the other agent's radius
+#
+# Fig. 1's caption: CARRL "is different from simply inflating the obstacle radius, since the
+# action values contain information about environment dynamics". That simple defence, run on
+# the same episodes at the named magnitudes and every ε
+# (`carrl.domains.collision_avoidance.inflate_radius`): the nominal DQN shown the other agent
+# larger by the most its sensed position can be off (√2 ε, what CARRL's ball puts on the gap),
+# the gap shrunk by as much. Differences are inflated minus CARRL, paired by episode. The rule:
+# the two differ if more points than chance gives (binomial at 5 %) have a paired reward
+# interval that excludes 0; at ε = 0 both are the nominal DQN (checked, episode by episode).
+
+# %%
+inflated = sweep(fig3_config(mode, model_name, opponent=opponent,
+                             perturbations=GRID.named_perturbations())
+                 .replace(defense="inflated-radius"), n_jobs=n_jobs, progress=False)
+contrast = inflated.merge(df, on=[*POINT, "seed", "episode"], suffixes=("_inflated", "_carrl"))
+if len(contrast) != len(inflated):
+    raise RuntimeError("the inflated-radius episodes are not a subset of the Fig. 3 sweep's")
+for metric in ("collided", "reward"):
+    for side in ("inflated", "carrl"):
+        contrast[f"{metric}_{side}"] = contrast[f"{metric}_{side}"].astype(float)
+    contrast[f"{metric}_diff"] = contrast[f"{metric}_inflated"] - contrast[f"{metric}_carrl"]
+contrast["ends differently"] = (contrast["steps_inflated"] != contrast["steps_carrl"]) | (
+    contrast["collided_diff"] != 0) | (contrast["reached_goal_inflated"]
+                                       != contrast["reached_goal_carrl"])
+at_zero = contrast[contrast["eps"] == 0]
+inflated_nominal_same = bool(not at_zero["ends differently"].any()
+                             and (at_zero["reward_diff"] == 0).all())
+if not inflated_nominal_same:
+    raise RuntimeError("at eps = 0 the inflated-radius policy must be the nominal DQN")
+contrast_summary = summarize(contrast, by=POINT, metrics=(
+    "collided_carrl", "collided_inflated", "collided_diff", "reward_carrl", "reward_inflated",
+    "reward_diff", "ends differently"))
+display(table(interval_table(contrast_summary, POINT, [
+    "collided_carrl", "collided_inflated", "reward_carrl", "reward_inflated", "reward_diff"],
+    labels={"collided_carrl": ("collisions % CARRL", 100.0),
+            "collided_inflated": ("collisions % inflated radius", 100.0),
+            "reward_carrl": ("reward CARRL", 1.0), "reward_inflated": ("reward inflated", 1.0),
+            "reward_diff": ("reward, inflated - CARRL", 1.0)}),
+    labels={"magnitude": "magnitude (m)", "eps": "ε (m)"},
+    digits={"ε (m)": 3, "magnitude (m)": 2, "collisions % CARRL": 1,
+            "collisions % inflated radius": 1}))
+robust_points = contrast_summary[contrast_summary["eps"] > 0]
+reward_separated = robust_points[(robust_points["reward_diff_lo"] > 0)
+                                 | (robust_points["reward_diff_hi"] < 0)]
+inflate_judgement = differs_beyond_chance(len(reward_separated), len(robust_points))
+inflated_better = int((reward_separated["reward_diff_mean"] > 0).sum())
+ends_differently = 100 * contrast.loc[contrast["eps"] > 0, "ends differently"].mean()
+inflate_claim = Claim.judged(
+    "Fig. 1", CLAIMS["fig1_inflate"],
+    f"{len(reward_separated)} of {len(robust_points)} points (ε > 0) with a paired reward "
+    f"interval excluding 0 (inflated better at {inflated_better}, CARRL better at "
+    f"{len(reward_separated) - inflated_better}); {ends_differently:.1f} % of the episodes "
+    "end differently",
+    inflate_judgement, "CARRL vs the inflated-radius DQN, paired by episode, at ε > 0")
+display(Markdown(claims_markdown([inflate_claim], paper_column)))
+
+# %% [markdown]
 # ## Beyond the paper: PGD (Fast-Lin)
 #
 # The peers (SA-DQN, RADIAL-RL, WocaR-RL) evaluate against projected gradient descent: FGST's
@@ -392,6 +451,13 @@ record = write_record(out_dir, "03_robustness_vs_eps", {
                                        "changed_mean"]],
     "crown_nominal_identical": nominal_same,
     "attacks": attacks.reset_index(),
+    "inflated_radius": {"nominal_identical": inflated_nominal_same,
+                        "points": contrast_summary[[*POINT, "n", "collided_carrl_mean",
+                                                    "collided_inflated_mean", "reward_diff_mean",
+                                                    "reward_diff_lo", "reward_diff_hi",
+                                                    "ends differently_mean"]],
+                        "claim": {"verdict": inflate_claim.verdict, "ours": inflate_claim.ours,
+                                  "rule": inflate_claim.rule}},
     "sensor_models": sensor_table,
     "orca_horizon": {"training_s": TRAINING_HORIZON, "non_orca_identical": non_orca_identical,
                      "points": horizon_summary[["episodes", *POINT, "n", "collided_1s_mean",

@@ -66,6 +66,11 @@ class Domain:
     evaluation seed)."""
     selection_score: Callable[[Any], float] | None = None
     """``selection_score(result)``: a checkpoint's score from its ``Episodes`` on that batch."""
+    baselines: Mapping[str, Callable[[np.ndarray, np.ndarray, float], np.ndarray]] = field(
+        default_factory=dict)
+    """Defences other than CARRL by name: each an observation transform
+    (``carrl.policy.ObservationTransform``) that the nominal DQN acts on; a sweep runs one
+    with ``SweepConfig(defense=name)``."""
     roundings_per_step: int = 1
     """float64 roundings per step behind the reward and metrics of an episode
     (``carrl.certify.rounding``): 1 where a step's reward is an exact number (the sparse

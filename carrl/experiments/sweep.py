@@ -46,7 +46,7 @@ from carrl.io import (
     ensure_writable,
 )
 from carrl.models import SHIPPED, load_model
-from carrl.policy import CARRLPolicy
+from carrl.policy import CARRLPolicy, TransformedDQN
 from carrl.threats.perturbations import PERTURBATIONS, make_perturbation
 
 __all__ = [
@@ -145,6 +145,9 @@ class SweepConfig:
     - ``seeds`` x ``episodes``: episode keys ``(s, e)``; the paper's protocol is 5 x 100.
     - ``sensor``: the domain's sensor model by name (default: its perturbation model).
     - ``method``: ``"fast-lin"`` (the paper's), ``"crown"`` or ``"ibp"``; ``p``: the ball's norm.
+    - ``defense``: ``"carrl"`` (CARRL at each ``eps``), or one of the domain's ``baselines``
+      (``carrl.policy.TransformedDQN`` on its observation transform at each ``eps``; e.g.
+      collision avoidance's ``"inflated-radius"``).
     - ``env``: the domain's options (collision avoidance: ``cases`` "paper"/"generated",
       ``opponent``, ``time_ratio``, ``orca_time_horizon``); missing ones take the defaults.
     - ``pgd_steps``, ``pgd_step_size``: PGD's iterations and step (default ``2.5 eps / steps``).
@@ -166,6 +169,7 @@ class SweepConfig:
     pgd_steps: int = 10
     pgd_step_size: float | None = None
     magnitude_scale: Sequence[float] | None = None
+    defense: str = "carrl"
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -185,6 +189,9 @@ class SweepConfig:
         sensor = domain.sensor(self.sensor)
         set_(self, "sensor", sensor.name)
         check_method(self.method)
+        if self.defense != "carrl" and self.defense not in domain.baselines:
+            raise ValueError(f"defense must be 'carrl' or one of domain {domain.name!r}'s "
+                             f"baselines {sorted(domain.baselines)}, got {self.defense!r}")
         set_(self, "p", check_p(self.p))
         for name in ("eps_scale", "magnitude_scale"):
             if getattr(self, name) is not None:
@@ -289,7 +296,11 @@ def _run_block(config: SweepConfig, kind: str, magnitude: float, seed: int) -> p
     seeds = np.full(len(episodes), seed)
     eps = np.repeat(np.asarray(config.eps, dtype=np.float64), n_ep)
     scale = np.ones(sensor.k) if config.eps_scale is None else np.asarray(config.eps_scale)
-    policy = CARRLPolicy(net, 0.0, sensor=sensor, p=config.p, method=config.method)
+    if config.defense == "carrl":
+        policy = CARRLPolicy(net, 0.0, sensor=sensor, p=config.p, method=config.method)
+    else:
+        policy = TransformedDQN(net, domain.baselines[config.defense], 0.0, sensor=sensor,
+                                p=config.p, method=config.method, name=config.defense)
     size = magnitude if config.magnitude_scale is None else \
         magnitude * np.asarray(config.magnitude_scale)  # per error component
     perturbation = make_perturbation(kind, size, sensor, net=net, seed=0,

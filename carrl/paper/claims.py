@@ -7,7 +7,8 @@ changed result changes the verdict.
 - ``Estimate(mean, lo, hi)``: a number with its (95 %) interval.
 - Rules (each returns a ``Judgement``: the verdict and the rule's text): ``lower_than``,
   ``lower_than_all`` (below every one of several references), ``higher_than``, ``at_most``,
-  ``at_least``, ``largest``, ``correlated``, ``uncorrelated``,
+  ``at_least``, ``largest``, ``correlated``, ``uncorrelated``, ``differs_beyond_chance`` (more
+  points differ than chance gives),
   ``both_hold``, ``increasing``, ``matches_paper`` (the paper's number within our interval),
   ``holds_typically`` (an effect over many trained networks),
   ``rank_correlated`` (Spearman's rho of a stated sign).
@@ -29,6 +30,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from scipy.stats import binom
 
 from carrl.io import atomic_write_text
 
@@ -46,6 +48,7 @@ __all__ = [
     "claims_markdown",
     "claims_table",
     "correlated",
+    "differs_beyond_chance",
     "higher_than",
     "holds_typically",
     "increasing",
@@ -300,6 +303,34 @@ def largest(values: Mapping[Any, float], which: Any) -> Judgement:
     if mine > max(others):
         return Judgement(REPRODUCED, rule)
     return Judgement(PARTLY if mine > min(others) else NOT, rule)
+
+
+def differs_beyond_chance(separated: int, points: int, level: float = 0.05) -> Judgement:
+    """Two policies differ: more points have a paired interval excluding 0 than chance gives.
+
+    With no difference anywhere, each point's ``1 - level`` interval excludes 0 with probability
+    ``level``, so the count is at most Binomial(``points``, ``level``). Reproduced if a count
+    this large has probability below ``level`` under it; partly if some point differs but no
+    more than chance explains; not reproduced if none does.
+
+    :param separated: points whose paired interval of the difference excludes 0.
+    :param points: points compared (>= 1).
+    :param level: the intervals' error rate and the test's (0.05: 95 % intervals).
+    """
+    if isinstance(points, bool) or not isinstance(points, int | np.integer) or points < 1:
+        raise ValueError(f"points must be a positive integer, got {points!r}")
+    if isinstance(separated, bool) or not isinstance(separated, int | np.integer) or \
+            not 0 <= separated <= points:
+        raise ValueError(f"separated must be an integer in [0, {points}], got {separated!r}")
+    if not 0 < level < 1:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    chance = float(binom.sf(separated - 1, points, level))  # P(count >= separated | no effect)
+    rule = (f"more of the {points} points with a paired 95 % interval excluding 0 than chance "
+            f"gives (binomial, p < {level:g}): reproduced; at least one: partly; none: not "
+            "reproduced")
+    if separated > 0 and chance < level:
+        return Judgement(REPRODUCED, rule)
+    return Judgement(PARTLY if separated > 0 else NOT, rule)
 
 
 def correlated(r: Estimate, strong: float = 0.7) -> Judgement:

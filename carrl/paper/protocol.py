@@ -314,6 +314,9 @@ def paper_label(parameters: Mapping[str, Any],
 
 
 CLAIMS: dict[str, str] = {
+    "fig1_inflate": "Note this is different from simply inflating the obstacle radius, since "
+                    "the action values contain information about environment dynamics, e.g., "
+                    "blue agent's cooperativeness",
     "fig3_nominal": "Increasing the magnitude of adversarial, or noisy perturbation, eps_adv, "
                     "sigma drastically 1) increases the average number of collisions [...] "
                     "(at eps=0)",
@@ -342,7 +345,8 @@ CLAIMS: dict[str, str] = {
     "fig6_eps1": "the agent \"runs away\" from the obstacle and never reaches the goal, also "
                  "seen in Fig. 6(f) [eps = 1.0]",
 }
-"""The paper's claims checked by the Fig. 3-6 pages, quoted (Sec. 5.1 and the captions)."""
+"""The paper's claims checked by the Fig. 3-6 pages, quoted (Sec. 5.1 and the captions; Fig. 1's
+on the Fig. 3 page)."""
 
 
 CARTPOLE_CLAIMS: dict[str, str] = {

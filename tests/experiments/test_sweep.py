@@ -19,11 +19,12 @@ from carrl.domains.collision_avoidance import (
     MIXED_CYCLE,
     SENSED_POSITION,
     blocked_goal,
+    inflate_radius,
     paper_cases,
 )
 from carrl.experiments.sweep import SweepConfig, sweep
 from carrl.models import load_model
-from carrl.policy import CARRLPolicy
+from carrl.policy import CARRLPolicy, TransformedDQN
 from carrl.threats.perturbations import make_perturbation
 from carrl.threats.wrappers import PerturbedObservation
 
@@ -57,8 +58,10 @@ def test_sweep_columns_reproducible_and_common_random_numbers(tmp_path) -> None:
     assert (df[df.eps == 1.0].certified_rate < 1).any()
 
 
-def _replay(net, cfg: SweepConfig, row: pd.Series) -> tuple[float, int, bool, bool]:
-    """One sweep row, replayed with the single gymnasium env, the wrapper and the policy."""
+def _replay(net, cfg: SweepConfig, row: pd.Series,
+            make_policy=None) -> tuple[float, int, bool, bool]:
+    """One sweep row, replayed with the single gymnasium env, the wrapper and the policy
+    (``make_policy(eps)``; default ``CARRLPolicy``)."""
     opts = cfg.options
     case = paper_cases(int(row.seed), int(row.episode) + 1)[int(row.episode)]
     kind, magnitude = row.perturbation, float(row.magnitude)
@@ -67,7 +70,8 @@ def _replay(net, cfg: SweepConfig, row: pd.Series) -> tuple[float, int, bool, bo
     env = PerturbedObservation(
         gymnasium.make(CA, opponent=row.opponent, time_ratio=opts["time_ratio"],
                        orca_time_horizon=opts["orca_time_horizon"]), pert)
-    policy = CARRLPolicy(net, float(row.eps), sensor=SENSED_POSITION, method=cfg.method)
+    policy = CARRLPolicy(net, float(row.eps), sensor=SENSED_POSITION, method=cfg.method) \
+        if make_policy is None else make_policy(float(row.eps))
     obs, _ = env.reset(options={"agents": case, "episode_key": (int(row.seed),
                                                                 int(row.episode))})
     total, steps, done, info = 0.0, 0, False, {}
@@ -97,6 +101,25 @@ def test_sweep_rows_replay_with_the_single_env(kind: str, magnitude: float) -> N
     # The perturbation matters for this network: without it some episodes go otherwise.
     clean = sweep(cfg.replace(perturbations={"none": [0.0]}), cache=False, progress=False)
     assert (clean.steps.to_numpy() != df.steps.to_numpy()).any()
+
+
+def test_the_inflated_radius_baseline_replays_and_differs_from_carrl() -> None:
+    """Fig. 1's "simply inflating the obstacle radius" as a sweep: every row equals the single
+    env with ``TransformedDQN``; at eps = 0 the nominal DQN, row for row; beyond, not CARRL."""
+    net = load_model("collision-avoidance")
+    cfg = SweepConfig(net, eps=(0.0, 0.2), perturbations={"uniform": [0.4]}, seeds=(2,),
+                      episodes=8, defense="inflated-radius")
+    df = sweep(cfg, cache=False, progress=False)
+    for row in df.itertuples():
+        replay = _replay(net, cfg, row, lambda eps: TransformedDQN(
+            net, inflate_radius, eps, sensor=SENSED_POSITION, name="inflated-radius"))
+        assert (row.reward, row.steps, row.collided, row.reached_goal) == replay, row
+    carrl = sweep(cfg.replace(defense="carrl"), cache=False, progress=False)
+    nominal = df.eps == 0
+    pd.testing.assert_frame_equal(df[nominal], carrl[nominal])
+    assert (df.loc[~nominal, "steps"].to_numpy() != carrl.loc[~nominal, "steps"].to_numpy()).any()
+    with pytest.raises(ValueError, match="baselines"):
+        cfg.replace(defense="bigger-radius")
 
 
 def test_paper_cases_order_opponents_and_blocked_flag() -> None:

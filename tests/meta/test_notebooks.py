@@ -133,6 +133,12 @@ def check_03(numbers: dict, claims: list[dict], out: Path) -> None:
             (ours,) = _rows(numbers, "curves", perturbation=row["perturbation"],
                             magnitude=row["magnitude"], eps=0.0)
             assert row["collided_mean"] == ours["collided_mean"]
+    # Fig. 1's inflated radius: the nominal DQN at eps = 0, a verdict from the stated rule.
+    inflated = numbers["inflated_radius"]
+    assert inflated["nominal_identical"] is True
+    assert len(inflated["points"]) == len(g.eps) * (1 + named)
+    assert inflated["claim"]["verdict"] in ("reproduced", "partly", "not reproduced")
+    assert "binomial" in inflated["claim"]["rule"]
     # ORCA at the training's 5 s horizon: only the episodes that meet ORCA can end differently.
     horizon = numbers["orca_horizon"]
     assert horizon["training_s"] == 5.0 and horizon["non_orca_identical"] is True

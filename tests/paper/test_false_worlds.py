@@ -25,6 +25,7 @@ from carrl.paper.claims import (
     at_most,
     both_hold,
     correlated,
+    differs_beyond_chance,
     higher_than,
     holds_typically,
     increasing,
@@ -433,3 +434,16 @@ def test_lower_than_all_takes_the_weakest_verdict() -> None:
         lower_than_all(E.exact(0.0), {})
     with pytest.raises(TypeError, match="must be an Estimate"):
         lower_than_all(E.exact(0.0), {"a": 0.5})
+
+
+def test_differs_beyond_chance_says_every_verdict() -> None:
+    # two identical policies: no point differs
+    assert differs_beyond_chance(0, 40).verdict == NOT
+    # 2 of 40 at 95 %: what chance alone gives (P(X >= 2) = 0.60)
+    assert differs_beyond_chance(2, 40).verdict == PARTLY
+    # 8 of 40: P(X >= 8) = 0.0006 without a difference
+    assert differs_beyond_chance(8, 40).verdict == REPRODUCED
+    assert differs_beyond_chance(1, 1).verdict == PARTLY  # one point cannot beat chance at 5 %
+    for bad in ((5, 4), (-1, 4), (1, 0), (1.5, 4)):
+        with pytest.raises(ValueError):
+            differs_beyond_chance(*bad)

@@ -22,6 +22,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from carrl import ENV_IDS
 from carrl.domains import Domain, register_domain, with_defaults
 
+from .baselines import BASELINES, inflate_radius
 from .batched import (
     BatchedCollisionAvoidance,
     CollisionAvoidanceVecEnv,
@@ -71,6 +72,7 @@ __all__ = [
     "CollisionAvoidanceVecEnv",
     "DT",
     "GOAL_TOLERANCE",
+    "BASELINES",
     "INDEPENDENT_GAP",
     "MIXED_CYCLE",
     "OBS_NAMES",
@@ -84,6 +86,7 @@ __all__ = [
     "Opponent",
     "Trajectory",
     "blocked_goal",
+    "inflate_radius",
     "check_opponent",
     "draw_case",
     "make_opponent",
@@ -187,6 +190,7 @@ DOMAIN = Domain(
     selection_batch=_selection_batch,
     selection_score=_selection_score,
     data_files=(PAPER_CASES_PATH, GA3C_WEIGHTS),
+    baselines=BASELINES,
     default_action=len(ACTIONS) // 2,
     notes=f"opponents: {', '.join(o for o in OPPONENTS if o != 'mixed')}; "
           f"mixed cycles {', '.join(MIXED_CYCLE)} by case index",
