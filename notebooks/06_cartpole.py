@@ -70,6 +70,7 @@ from carrl.paper.protocol import (
     CARTPOLE_SETTING,
     CARTPOLE_SOLVED,
     PAPER_PRECISION,
+    THRESHOLDS,
     check_mode,
     paper_label,
 )
@@ -337,20 +338,22 @@ claims = [
     Claim.judged("Sec. 5.2", CARTPOLE_CLAIMS["generalize"],
                  f"{frac['scalar']['k']} of {frac['scalar']['n']} networks recover half the "
                  f"loss ({share['scalar'].text(digits=2)})",
-                 holds_typically(share["scalar"], frac["scalar"]["k"]),
+                 holds_typically(share["scalar"], frac["scalar"]["k"],
+                                 THRESHOLDS["typical"].reproduced),
                  "share of eligible networks where CARRL at ε = 0.05 recovers >= half of the "
                  "noise loss, Clopper-Pearson interval"),
     Claim.judged("Sec. 1 (ii)", CARTPOLE_CLAIMS["vector_eps"],
                  f"{frac['scaled']['k']} of {frac['scaled']['n']} networks recover half the "
                  f"loss ({share['scaled'].text(digits=2)}); median paired difference to scalar "
                  f"ε {diff.text(digits=3)}",
-                 holds_typically(share["scaled"], frac["scaled"]["k"]),
+                 holds_typically(share["scaled"], frac["scaled"]["k"],
+                                 THRESHOLDS["typical"].reproduced),
                  "share of eligible networks where the per-dimension ε = 0.05 recovers >= half "
                  "of the noise loss"),
     Claim.judged("ours", "(our hypothesis, not the paper's) the less a network's two Q-values "
                  "differ in input sensitivity, the more CARRL recovers",
                  f"Spearman ρ = {rho.text(digits=2)} (n = {int(hypothesis['n'])})",
-                 rank_correlated(rho, negative=True),
+                 rank_correlated(rho, negative=True, strong=THRESHOLDS["rank_strong"].reproduced),
                  "recovery at ε = 0.05 against the asymmetry on noisy observations, eligible "
                  "networks"),
 ]

@@ -62,7 +62,7 @@ from carrl.figures import save_figure, table
 from carrl.models import load_model
 from carrl.paper.claims import Claim, Estimate, at_most, claims_markdown, write_record
 from carrl.paper.figures import runtime_bars
-from carrl.paper.protocol import check_mode
+from carrl.paper.protocol import THRESHOLDS, check_mode
 from carrl.policy import CARRLPolicy
 
 check_mode(mode)
@@ -158,7 +158,9 @@ display(Markdown(
 # travels, so the claims below compare ratios. Rules: the certified pass costs at most the
 # paper's 2x a nominal pass (reproduced; at most 4x: partly); one decision at most the paper's
 # 20x (reproduced; at most 40x: partly); one pass over all actions is faster than the paper's
-# 11 queries (reproduced if at least 5x faster; partly if faster at all).
+# 11 queries (reproduced if at least 5x faster; partly if faster at all). Each threshold and
+# where it comes from: `carrl.paper.protocol.THRESHOLDS` ("partly" at twice an approximate
+# number of the paper is our convention for its "~", `PARTLY_FACTOR`).
 
 # %%
 ms = timings.set_index(["what", "batch"])["ms"]
@@ -177,15 +179,16 @@ display(table(comparison, digits=1, index=True))
 claims = [
     Claim.judged("Sec. 5.1 runtime", "One forward pass with certified bounds took ~2ms, which "
                  "compares to a forward pass of our nominal DQN of ~1ms",
-                 f"{pass_ratio:.1f}x nominal", at_most(Estimate.exact(pass_ratio), 2.0, 4.0, "x"),
+                 f"{pass_ratio:.1f}x nominal",
+                 at_most(Estimate.exact(pass_ratio), *THRESHOLDS["runtime_pass"].pair, "x"),
                  "Fast-Lin pass / nominal pass, batch 1"),
     Claim.judged("Sec. 5.1 runtime", "querying the policy took ~20ms",
                  f"{decision_ratio:.1f}x nominal",
-                 at_most(Estimate.exact(decision_ratio), 20.0, 40.0, "x"),
+                 at_most(Estimate.exact(decision_ratio), *THRESHOLDS["runtime_decision"].pair, "x"),
                  "CARRL decision / nominal pass, batch 1"),
     Claim.judged("Sec. 5.1 runtime", "The runtime could be reduced by parallelizing the action "
                  "queries", f"{queries_ratio:.1f}x faster",
-                 at_most(Estimate.exact(1.0 / queries_ratio), 0.2, 1.0),
+                 at_most(Estimate.exact(1.0 / queries_ratio), *THRESHOLDS["runtime_queries"].pair),
                  "time of one pass over all actions / time of 11 queries, batch 1"),
 ]
 display(Markdown(claims_markdown(claims)))
@@ -207,7 +210,8 @@ display(Markdown(
 # outputs with two hidden layers of 64 to 1024 neurons (random weights: the cost does not depend
 # on them beyond which neurons are undecided), and fit `time ∝ size^k` in log-log over the
 # number of weights. Rule: `k` at most 1.2 (linear, with 0.2 for timing noise on a shared CPU):
-# reproduced; at most 2: partly (polynomial); more: not reproduced.
+# reproduced; at most 2: partly (polynomial); more: not reproduced
+# (`THRESHOLDS["runtime_scaling"]`).
 
 # %%
 WIDTHS = {"smoke": (64, 256), "quick": (64, 128, 256, 512), "full": (64, 128, 256, 512, 1024)}[
@@ -232,7 +236,8 @@ claims.append(Claim.judged(
     "Sec. 5.1 runtime", "should remain low for larger networks, as [Weng et al. 2018] shows "
     "that the runtime scales linearly with the network size",
     f"time ∝ weights^{exponent:.2f} from {sizes['weights'].iloc[0]:,} to "
-    f"{sizes['weights'].iloc[-1]:,} weights", at_most(Estimate.exact(exponent), 1.2, 2.0),
+    f"{sizes['weights'].iloc[-1]:,} weights",
+    at_most(Estimate.exact(exponent), *THRESHOLDS["runtime_scaling"].pair),
     "the exponent k of a CARRL decision's time against the number of weights"))
 display(Markdown(claims_markdown(claims[-1:])))
 

@@ -54,7 +54,7 @@ from carrl.figures import save_figure, table
 from carrl.models import load_model
 from carrl.paper.claims import Claim, Estimate, at_most, claims_markdown, write_record
 from carrl.paper.figures import bound_tightness
-from carrl.paper.protocol import check_mode
+from carrl.paper.protocol import THRESHOLDS, check_mode
 
 check_mode(mode)
 torch.set_num_threads(1)
@@ -130,8 +130,9 @@ display(table(shown.rename(columns={"side": "bound", "eps": "ε (m)"}).pivot_tab
 #
 # Rule: Fast-Lin's median relative gap of the lower bound over all states, actions and ε at
 # most 10 % (reproduced), at most 35 % (partly), more: not reproduced, with a bootstrap 95 %
-# interval over the (state, action, ε) cases. Note the reference: the exact extremes, not an LP
-# relaxation, so our gaps can only be larger than the paper's.
+# interval over the (state, action, ε) cases (`carrl.paper.protocol.THRESHOLDS["tightness"]`:
+# 35 % is the largest gap to LP-based bounds the Fast-Lin paper reports). Note the reference:
+# the exact extremes, not an LP relaxation, so our gaps can only be larger than the paper's.
 
 # %%
 lower = gaps[(gaps["side"] == "lower")].dropna()
@@ -146,7 +147,8 @@ looser = int((crown["gap"] > fl.loc[crown.index, "gap"] + 1e-9).sum())
 claims = [Claim.judged(
     "Sec. 1 (Fast-Lin)", "its bound has been shown to be within 10% error of the true bound",
     f"median {100 * median.mean:.1f} % [{100 * median.lo:.1f}, {100 * median.hi:.1f}]",
-    at_most(median, 0.10, 0.35), "Fast-Lin's median relative gap of the lower bound")]
+    at_most(median, *THRESHOLDS["tightness"].pair),
+    "Fast-Lin's median relative gap of the lower bound")]
 display(Markdown(claims_markdown(claims)))
 n_bounds = len(states) * len(eps_values)
 cost = pd.Series({("exact (MILP)" if k.startswith("exact") else METHODS[k]): 1e3 * v / n_bounds

@@ -38,6 +38,9 @@ __all__ = [
     "PAPER_SETTING",
     "RobustnessGrid",
     "SwapProtocol",
+    "PARTLY_FACTOR",
+    "THRESHOLDS",
+    "Threshold",
     "UNPERTURBED_EPS",
     "check_mode",
     "fig3_config",
@@ -362,6 +365,54 @@ CARTPOLE_CLAIMS: dict[str, str] = {
                   "vector",
 }
 """The paper's CartPole claims (Sec. 5.2) and its motivation of a vector eps (Sec. 1), quoted."""
+
+
+@dataclass(frozen=True)
+class Threshold:
+    """A rule's bounds: ``reproduced`` (and ``partly`` where the rule has a second), and whence."""
+
+    reproduced: float
+    partly: float | None
+    source: str
+
+    @property
+    def pair(self) -> tuple[float, float]:
+        """``(reproduced, partly)``, the two bounds ``at_most``/``at_least`` take."""
+        if self.partly is None:
+            raise ValueError(f"this threshold has one bound only ({self.source})")
+        return self.reproduced, self.partly
+
+
+PARTLY_FACTOR = 2.0
+"""Where the paper gives an approximate number ("~2 ms"), "partly" reaches to this multiple of
+it: our convention for "~", the one threshold here that is not the paper's."""
+
+THRESHOLDS: dict[str, Threshold] = {
+    "runtime_pass": Threshold(2.0, 2.0 * PARTLY_FACTOR, "the certified pass took ~2 ms against "
+                              "~1 ms for the nominal pass: 2x (Sec. 5.1)"),
+    "runtime_decision": Threshold(20.0, 20.0 * PARTLY_FACTOR, "querying the policy took ~20 ms "
+                                  "against ~1 ms: 20x (Sec. 5.1)"),
+    "runtime_queries": Threshold(1.0 / 5.0, 1.0, "'could be reduced by parallelizing the action "
+                                 "queries': one pass over 11 actions at least 5x faster than 11 "
+                                 "queries (half the 11x that no overhead would give) reproduces "
+                                 "it, faster at all is partly"),
+    "runtime_scaling": Threshold(1.2, 2.0, "'the runtime scales linearly with the network "
+                                 "size' (Weng et al. 2018): time ~ weights^k, k = 1 with 20 % "
+                                 "for measurement; below quadratic, partly"),
+    "tightness": Threshold(0.10, 0.35, "'within 10% error of the true bound' (Sec. 1); partly "
+                           "up to 35 %, the largest gap to LP-based bounds Weng et al. 2018 "
+                           "report"),
+    "fig4_correlated": Threshold(0.7, None, "'linearly correlated': Pearson r >= 0.7, "
+                                 "conventionally strong, with its 95 % interval above 0"),
+    "fig4_uncorrelated": Threshold(0.5, None, "'does not exist': |r| < 0.5, below a moderate "
+                                   "correlation, with its 95 % interval containing 0"),
+    "typical": Threshold(0.5, None, "'can generalize' over trained networks: more than half of "
+                         "them, the Clopper-Pearson 95 % interval above one half"),
+    "rank_strong": Threshold(0.5, None, "our hypothesis: Spearman |rho| >= 0.5 of the stated "
+                             "sign, with its interval excluding 0"),
+}
+"""Every threshold of the pages' rules, with where it comes from (one place; the pages and
+``carrl.paper.robustness_claims`` read them here)."""
 
 
 UNPERTURBED_EPS = 0.1

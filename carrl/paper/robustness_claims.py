@@ -49,7 +49,13 @@ from carrl.paper.claims import (
     lower_than_all,
     uncorrelated,
 )
-from carrl.paper.protocol import CLAIMS, UNPERTURBED_EPS, RobustnessGrid, with_unperturbed
+from carrl.paper.protocol import (
+    CLAIMS,
+    THRESHOLDS,
+    UNPERTURBED_EPS,
+    RobustnessGrid,
+    with_unperturbed,
+)
 
 __all__ = [
     "CYCLE",
@@ -333,7 +339,7 @@ def fig4_claims(frame: pd.DataFrame, *, n_boot: int = 2000, seed: int = 0) -> tu
                                    "to judge a line: not reproduced (cannot be shown)")
         ours = f"{len(mags)} non-zero magnitude(s)"
     else:
-        base = correlated(r_fgst)
+        base = correlated(r_fgst, THRESHOLDS["fig4_correlated"].reproduced)
         judgement = base if line else Judgement(NOT, base.rule)
         slope, intercept = np.polyfit(mags, best, 1)
         ours = (f"Pearson r = {r_fgst.text(digits=2)} on the {len(mags)} non-zero magnitudes; "
@@ -354,7 +360,7 @@ def fig4_claims(frame: pd.DataFrame, *, n_boot: int = 2000, seed: int = 0) -> tu
                 "one): there is no defending ε to correlate" if never else
                 f"{len(mags_n)} non-zero magnitude(s): no correlation to judge")
     else:
-        judgement = uncorrelated(r_noise)
+        judgement = uncorrelated(r_noise, THRESHOLDS["fig4_uncorrelated"].reproduced)
         ours = (f"Pearson r = {r_noise.text(digits=2)} on the {len(mags_n)} non-zero magnitudes "
                 f"(best ε {', '.join(f'{b:g}' for b in best_n)} m)")
     claims.append(Claim(

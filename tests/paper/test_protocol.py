@@ -5,6 +5,7 @@ given only when the parameters equal the paper's."""
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pandas as pd
@@ -19,6 +20,7 @@ from carrl.paper.protocol import (
     CLAIMS,
     MODES,
     PAPER_SETTING,
+    THRESHOLDS,
     RobustnessGrid,
     check_mode,
     fig3_config,
@@ -158,3 +160,18 @@ def test_every_quoted_claim_is_checked_by_a_page() -> None:
     for name, quote in CLAIMS.items():
         assert len(quote) > 20
         assert f'CLAIMS["{name}"]' in sources, name
+
+
+def test_every_threshold_is_stated_once_with_its_source_and_used() -> None:
+    notebooks = ROOT / "notebooks"
+    sources = "".join(path.read_text() for path in notebooks.glob("[0-9][0-9]_*.py"))
+    sources += (ROOT / "carrl" / "paper" / "robustness_claims.py").read_text()
+    for name, threshold in THRESHOLDS.items():
+        assert len(threshold.source) > 30, name
+        assert f'THRESHOLDS["{name}"]' in sources, name
+        if threshold.partly is not None:
+            assert threshold.pair == (threshold.reproduced, threshold.partly)
+    # no rule on a page takes a number of its own
+    assert not re.search(r"\b(at_most|at_least)\([^,()]*(\([^()]*\))?[^,()]*,\s*[0-9]", sources)
+    with pytest.raises(ValueError, match="one bound only"):
+        _ = THRESHOLDS["typical"].pair
