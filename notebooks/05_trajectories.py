@@ -240,6 +240,32 @@ display(table(shown6, digits={"ε (m)": 2}))
 
 
 # %% [markdown]
+# ## Fig. 6 with the noise of Fig. 5 (the paper's text)
+#
+# The paper's text says Fig. 6 has "the same uniform noise addition" as Fig. 5; its caption says
+# the obstacle "is observed without noise", which the sections above follow. The text's reading:
+# the same family of swaps at every ε, each with the `noise_seeds` noise streams of Fig. 5 (±
+# `sigma` on the sensed position), CARRL on the same draws at every ε.
+
+# %%
+cases6n = np.tile(cases6, (n_noise, 1, 1))
+e6n = np.tile(e6, n_noise)
+keys6n = np.stack([np.repeat(np.arange(n_noise), len(cases6)), np.tile(np.arange(len(cases6)),
+                                                                       n_noise)], axis=1)
+noisy6 = rollout(base, cases6n, "noncoop", noise, keys=keys6n, eps=e6n)
+summary6n = summarize(pd.DataFrame({
+    "perturbation": "uniform", "magnitude": sigma, "eps": e6n,
+    "closest_gap": noisy6.closest_gap(), "reached_goal": noisy6.reached_goal.astype(float),
+    "collided": noisy6.collided.astype(float)}), metrics=("closest_gap", "reached_goal",
+                                                         "collided"))
+both6 = pd.concat([summary6.assign(observation="no noise (the caption)"),
+                   summary6n.assign(observation=f"noise ±{sigma:g} m (the text)")])
+display(table(interval_table(both6.rename(columns={"eps": "ε (m)"}), ["observation", "ε (m)"],
+                             ["closest_gap", "reached_goal", "collided"],
+                             {"closest_gap": ("closest surface gap (m)", 1.0)}),
+              digits={"ε (m)": 2}))
+
+# %% [markdown]
 # ## The paper's claims, computed
 #
 # Fig. 6's caution is judged over the ε below 1 m (the paper's 0-0.4 m), its run-away at the
@@ -275,6 +301,13 @@ def fig56_claims() -> list[Claim]:
         + ", ".join(f"{e:g}: {g.text(digits=2)}" for e, g in zip(eps6[cautious], family_gaps,
                                                                strict=True)),
         increasing(family_gaps), "family: mean closest gap along ε < 1 m"))
+    noisy_gaps = [est(row, "closest_gap") for _, row in summary6n[cautious].iterrows()]
+    claims.append(Claim.judged(
+        "Fig. 6 (text)", CLAIMS["fig6_caution"],
+        f"family with the Fig. 5 noise (±{sigma:g} m), mean closest gap (m) per ε: "
+        + ", ".join(f"{e:g}: {g.text(digits=2)}" for e, g in zip(eps6[cautious], noisy_gaps,
+                                                               strict=True)),
+        increasing(noisy_gaps), "family under the text's noise: mean closest gap along ε < 1 m"))
     if eps6[-1] > 0.4:
         goal_first, goal_last = est(summary6.iloc[0], "reached_goal"), \
             est(summary6.iloc[-1], "reached_goal")
@@ -335,6 +368,7 @@ record = write_record(out_dir, "05_trajectories", {
     "fig6_canonical": canonical6.reset_index().replace({np.nan: None}),
     "fig6_family": summary6.replace({np.nan: None}),
     "fig6_family_cases": n_family,
+    "fig6_family_noisy": summary6n.replace({np.nan: None}),
     "nominal_clean": {"closest_gap": float(clean5.closest_gap()[0]),
                       "steps": int(clean5.steps[0]), "outcome": clean5.outcomes[0]},
     "recordings": [p.name for p in written],

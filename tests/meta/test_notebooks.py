@@ -236,7 +236,10 @@ def check_05(numbers: dict, claims: list[dict], out: Path) -> None:
     family6 = numbers["fig6_family"]
     assert [row["eps"] for row in family6] == eps6
     assert all(row["n"] == n_family == numbers["fig6_family_cases"] for row in family6)
-    _check_claims(claims, 4)
+    noisy6 = numbers["fig6_family_noisy"]  # the text's reading: the Fig. 5 noise on Fig. 6
+    assert [row["eps"] for row in noisy6] == eps6
+    assert all(row["n"] == n_family * protocol.noise_seeds for row in noisy6)
+    _check_claims(claims, 5)
     assert len(numbers["recordings"]) == 2 + len(eps6)
     for name in numbers["recordings"]:
         assert (out / "recordings" / name).stat().st_size > 1000
