@@ -149,13 +149,16 @@ display(table(key_table, digits={c: 1 if "%" in c else 2 if "ε" in c else 3
 #
 # Each claim is decided by the rule in its row (`carrl.paper.robustness_claims.fig3_claims`), on
 # all episodes (as the paper counted them); the last column applies the same rule without the
-# blocked episodes. Intervals are 95 % bootstrap intervals of each point's mean (per point, not
-# paired: a conservative comparison). "Best ε" is the reward-maximising ε of the grid, the paper's
-# `eps_best` (Fig. 4), **chosen on one half of the episodes and judged on the other** (alternating
-# blocks of four, one turn of the opponent cycle, so both halves meet every opponent equally
-# often): chosen and judged on the same episodes, "the reward rises at the best ε" could only fail
-# where ε = 0 is itself the best. The in-sample best ε (chosen on all episodes, as in the key
-# numbers above) is shown beside it. The claim that the defense matters most under strong
+# blocked episodes. "Best ε" is the reward-maximising ε of the grid, the paper's `eps_best`
+# (Fig. 4), **chosen on one half of the episodes and judged on the other, then the other way
+# round** (two-fold cross-fitting; the halves are alternating blocks of four, one turn of the
+# opponent cycle, so both meet every opponent equally often): every episode is judged once, at the
+# ε chosen without it. Chosen and judged on the same episodes, "the reward rises at the best ε"
+# could only fail where ε = 0 is itself the best. The changes it is judged by (from ε = 0 to the
+# best ε, from the best ε to the largest) are **paired by episode** (every point plays the same
+# episodes), with paired 95 % bootstrap intervals; the two choices are shown as "a / b m" where
+# they differ, and the in-sample best ε (chosen on all episodes, as in the key numbers above)
+# beside them. The claim that the defense matters most under strong
 # perturbations compares the *non-zero* magnitudes only (magnitude 0 gains nothing by definition)
 # and is judged at the strongest one of our grid (the paper names 0.23 m and 0.55 m; our FGST grid
 # goes on to 0.3 m). "CARRL only marginally reduces the reward under no perturbations" has no

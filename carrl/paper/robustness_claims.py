@@ -6,13 +6,16 @@ is a step, the reward falls with eps, the best eps is constant) and where it hol
 
 Three choices make a false world come out "not reproduced":
 
-- **Choosing apart from judging.** "The best eps" (the paper's ``eps_best``, the reward argmax
-  over the grid) is chosen on one half of the episodes of every seed file and judged on the
-  other (``split_episodes``: alternating blocks of one opponent cycle; the episodes of one grid
-  point are common random numbers, so each half is the same half at every eps). The in-sample
-  choice, made and judged on all episodes as the paper did, is shown beside it. Chosen and
-  judged on the same episodes, "the reward rises at the best eps" can only fail where eps = 0
-  is itself the argmax.
+- **Choosing apart from judging, both ways.** "The best eps" (the paper's ``eps_best``, the
+  reward argmax over the grid) is chosen on one half of the episodes of every seed file and
+  judged on the other, then the halves swap (``cross_fit``: two-fold cross-fitting; the halves
+  are alternating blocks of one opponent cycle, ``split_episodes``). Every episode is judged
+  once, at the eps chosen without it, so no episode is both chosen on and judged on and none is
+  thrown away. The episodes of one grid point are common random numbers, so the judged
+  differences (best eps vs eps = 0, eps_max vs best eps) are paired by episode, with paired
+  bootstrap intervals. The in-sample choice, made and judged on all episodes as the paper did,
+  is shown beside it. Chosen and judged on the same episodes, "the reward rises at the best
+  eps" can only fail where eps = 0 is itself the argmax.
 - **Non-zero magnitudes only.** Magnitude 0 (no perturbation) has nothing to defend against:
   its gain is about 0 and its best eps near 0, so comparing the strongest magnitude against it,
   or fitting a line through it, makes the claim nearly automatic. "Strongest" compares the
@@ -30,13 +33,14 @@ Three choices make a false world come out "not reproduced":
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
 
 from carrl.domains.collision_avoidance import MIXED_CYCLE
-from carrl.experiments.stats import best_eps_bootstrap, check_rows, summarize
+from carrl.experiments.stats import METRICS, best_eps_bootstrap, check_rows, summarize
 from carrl.paper.claims import (
     NOT,
     Claim,
@@ -59,8 +63,10 @@ from carrl.paper.protocol import (
 
 __all__ = [
     "CYCLE",
+    "CrossFit",
     "MIN_LINE_MAGNITUDES",
     "best_row",
+    "cross_fit",
     "fig3_claims",
     "fig4_claims",
     "line_beats_step",
@@ -126,26 +132,90 @@ def split_episodes(frame: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
     return frame[choose], frame[~choose]
 
 
-def strongest_gain(judge: pd.DataFrame, choose: pd.DataFrame, kind: str) -> tuple[Judgement,
-                                                                                   dict]:
-    """Is CARRL's collision reduction largest at the strongest non-zero magnitude of ``kind``?
+@dataclass(frozen=True)
+class CrossFit:
+    """One perturbation's best eps chosen on each half, and every episode judged on the other.
 
-    The gain at a magnitude is collisions at eps = 0 minus at the best eps, the best eps chosen
-    on ``choose`` and the gain measured on ``judge`` (both ``summarize`` outputs). Judged by
-    ``largest`` over the non-zero magnitudes; with fewer than two, "not reproduced" (nothing to
-    compare). Returns the judgement and the gains by magnitude.
-
-    :param judge: ``summarize`` output of the judging episodes.
-    :param choose: ``summarize`` output of the choosing episodes.
-    :param kind: the perturbation kind.
+    ``chosen``: the best eps chosen on the first half and on the second. ``rows``: one row per
+    episode (``seed``, ``episode``) with each outcome of ``METRICS`` at the eps chosen on the
+    *other* half (``<metric>_best``), at eps = 0 (``<metric>_zero``) and at the grid's largest
+    eps (``<metric>_max``).
     """
-    magnitudes = sorted(float(m) for m in judge.loc[judge["perturbation"] == kind, "magnitude"]
-                        .unique() if m > 0)
-    gains = {}
-    for m in magnitudes:
-        best_eps = float(best_row(choose, kind, m)["eps"])
-        gains[m] = float(point(judge, kind, m, 0.0)["collided_mean"]
-                         - point(judge, kind, m, best_eps)["collided_mean"])
+
+    chosen: tuple[float, float]
+    rows: pd.DataFrame
+
+    def paired(self, first: str, second: str, *, n_boot: int = 1000) -> Estimate:
+        """The mean of ``first - second`` over the episodes, with its bootstrap interval.
+
+        :param first: a column of ``rows`` (e.g. ``"reward_best"``).
+        :param second: the column subtracted (e.g. ``"reward_zero"``).
+        :param n_boot: bootstrap replicates.
+        """
+        diff = (self.rows[first] - self.rows[second]).rename("diff").to_frame()
+        row = summarize(diff.assign(perturbation="paired"), by=("perturbation",),
+                        metrics=("diff",), n_boot=n_boot).iloc[0]
+        return Estimate.of(row, "diff")
+
+    def mean(self, column: str) -> float:
+        """The mean of ``column`` over the episodes.
+
+        :param column: a column of ``rows``.
+        """
+        return float(self.rows[column].mean())
+
+    @property
+    def chosen_text(self) -> str:
+        """The two choices, for a page."""
+        first, second = self.chosen
+        return f"{first:g} m" if first == second else f"{first:g} / {second:g} m"
+
+
+def _outcomes(rows: pd.DataFrame, eps: float) -> pd.DataFrame:
+    """The ``METRICS`` of ``rows`` at ``eps``, one row per ``(seed, episode)``, as floats."""
+    picked = rows.loc[np.isclose(rows["eps"].to_numpy(), eps), ["seed", "episode", *METRICS]]
+    return picked.astype({m: np.float64 for m in METRICS}).set_index(["seed", "episode"])
+
+
+def cross_fit(rows: pd.DataFrame, kind: str, magnitude: float, eps_max: float) -> CrossFit:
+    """Two-fold cross-fitting of the best eps of ``kind`` at ``magnitude`` (module docstring).
+
+    :param rows: sweep rows (``with_unperturbed`` for magnitude 0) with ``eps``, ``seed``,
+        ``episode``, ``reward`` and the other ``METRICS``.
+    :param kind: the perturbation kind.
+    :param magnitude: its magnitude (m).
+    :param eps_max: the grid's largest eps.
+    """
+    check_rows(rows, ["perturbation", "magnitude", "eps", "seed", "episode", *METRICS])
+    at_point = rows[(rows["perturbation"] == kind) & np.isclose(rows["magnitude"], magnitude)]
+    if at_point.empty:
+        raise ValueError(f"no sweep rows for {kind} {magnitude:g}")
+    halves = split_episodes(at_point)
+    chosen, parts = [], []
+    for choose, judge in (halves, halves[::-1]):
+        means = choose.groupby("eps")["reward"].mean()  # sorted by eps: ties go to the smallest
+        best = float(means.idxmax())
+        chosen.append(best)
+        parts.append(pd.concat([_outcomes(judge, best).add_suffix("_best"),
+                                _outcomes(judge, 0.0).add_suffix("_zero"),
+                                _outcomes(judge, eps_max).add_suffix("_max")], axis=1))
+    judged = pd.concat(parts).reset_index()
+    if judged.isna().any().any():
+        raise ValueError(f"{kind} {magnitude:g}: not every eps played the same episodes")
+    return CrossFit((chosen[0], chosen[1]), judged)
+
+
+def strongest_gain(fits: Mapping[float, CrossFit]) -> tuple[Judgement, dict]:
+    """Is CARRL's collision reduction largest at the strongest non-zero magnitude of a kind?
+
+    The gain at a magnitude is the cross-fitted collision rate at eps = 0 minus at the best eps
+    (``cross_fit``). Judged by ``largest`` over the non-zero magnitudes; with fewer than two,
+    "not reproduced" (nothing to compare). Returns the judgement and the gains by magnitude.
+
+    :param fits: one kind's ``cross_fit`` by magnitude (magnitude 0, if given, is left out).
+    """
+    gains = {m: fit.mean("collided_zero") - fit.mean("collided_best")
+             for m, fit in sorted(fits.items()) if m > 0}
     if len(gains) < 2:
         return Judgement(NOT, "needs at least two non-zero magnitudes to compare: not "
                               "reproduced (cannot be shown)"), gains
@@ -175,14 +245,6 @@ def line_beats_step(magnitudes: Sequence[float], best: Sequence[float]) -> bool:
     step_sse = min(float(np.sum((y[:k] - y[:k].mean()) ** 2) + np.sum((y[k:] - y[k:].mean()) ** 2))
                    for k in range(1, len(y)))
     return line_sse <= step_sse
-
-
-def _held_out(kind: str, m: float, choose: pd.DataFrame, judge: pd.DataFrame,
-              summary: pd.DataFrame) -> tuple[float, float, pd.Series, pd.Series]:
-    """The held-out best eps with its judged rows (eps = 0 and best), and the in-sample best."""
-    chosen = float(best_row(choose, kind, m)["eps"])
-    in_sample = float(best_row(summary, kind, m)["eps"])
-    return chosen, in_sample, point(judge, kind, m, 0.0), point(judge, kind, m, chosen)
 
 
 def paired_reward_loss(frame: pd.DataFrame, before: tuple[str, float, float],
@@ -229,12 +291,13 @@ def fig3_claims(frame: pd.DataFrame, grid: RobustnessGrid, *,
     est = Estimate.of
     rows = with_unperturbed(frame)
     summary = summarize(rows, n_boot=n_boot)
-    choose_rows, judge_rows = split_episodes(rows)
-    choose = summarize(choose_rows, n_boot=n_boot)
-    judge = summarize(judge_rows, n_boot=n_boot)
     named = [("fgst", m) for m in grid.named_fgst] + [("uniform", m) for m in grid.named_uniform]
     eps_max = max(grid.eps)
-    held = "chosen on one half of the episodes, judged on the other"
+    held = "chosen on one half of the episodes and judged on the other, both ways"
+    points = {("none", 0.0), *named, *grid.strongest.items(),
+              *(("fgst", m) for m in grid.fgst), *(("uniform", m) for m in grid.uniform)}
+    fits = {(kind, m): cross_fit(rows, kind, m, eps_max) for kind, m in sorted(points)}
+    zero_ref = Estimate.exact(0.0)
     claims = []
     base = point(summary, "none", 0.0, 0.0)
     for kind, m in grid.strongest.items():
@@ -249,18 +312,23 @@ def fig3_claims(frame: pd.DataFrame, grid: RobustnessGrid, *,
             ("collided", CLAIMS["fig3_collisions"], lower_than, "collisions"),
             ("reward", CLAIMS["fig3_reward"], higher_than, "reward")):
         for kind, m in named:
-            chosen, in_sample, zero, best = _held_out(kind, m, choose, judge, summary)
+            fit = fits[kind, m]
+            change = fit.paired(f"{metric}_best", f"{metric}_zero", n_boot=n_boot)
+            in_sample = best_row(summary, kind, m)
             scale, digits, unit = (100, 1, " %") if metric == "collided" else (1, 3, "")
             claims.append(Claim.judged(
                 "Fig. 3a/c" if metric == "collided" else "Fig. 3b/d", quote,
-                f"{kind} {m:g} m, held-out: {compare} {est(zero, metric).text(scale, digits, unit)}"
-                f" at ε = 0, {est(best, metric).text(scale, digits, unit)} at best ε = "
-                f"{chosen:g} m; in-sample best ε = {in_sample:g} m: "
-                f"{est(point(summary, kind, m, in_sample), metric).text(scale, digits, unit)}",
-                rule(est(best, metric), est(zero, metric)),
-                f"{compare} at the best ε ({held}) vs ε = 0"))
+                f"{kind} {m:g} m, cross-fitted: {compare} "
+                f"{scale * fit.mean(f'{metric}_zero'):.{digits}f}{unit} at ε = 0, "
+                f"{scale * fit.mean(f'{metric}_best'):.{digits}f}{unit} at best ε = "
+                f"{fit.chosen_text}; paired change "
+                f"{change.text(scale, digits, ' pp' if metric == 'collided' else '')}; "
+                f"in-sample best ε = {in_sample['eps']:g} m: "
+                f"{est(in_sample, metric).text(scale, digits, unit)}",
+                rule(change, zero_ref),
+                f"the paired change in {compare} from ε = 0 to the best ε ({held}), vs 0"))
     for kind in grid.strongest:
-        judgement, gains = strongest_gain(judge, choose, kind)
+        judgement, gains = strongest_gain({m: fit for (k, m), fit in fits.items() if k == kind})
         claims.append(Claim.judged(
             "Fig. 3a/c", CLAIMS["fig3_strongest"],
             f"{kind}, held-out: collision reduction (ε = 0 -> best ε), percentage points: "
@@ -281,15 +349,17 @@ def fig3_claims(frame: pd.DataFrame, grid: RobustnessGrid, *,
         f"CARRL's unperturbed reward loss at ε = {UNPERTURBED_EPS:g} m vs the nominal DQN's "
         "loss under the strongest perturbations (the paragraph's \"drastically\")"))
     for kind, m in [("none", 0.0), *grid.strongest.items()]:
-        chosen, in_sample, _, best = _held_out(kind, m, choose, judge, summary)
-        last = point(judge, kind, m, eps_max)
+        fit = fits[kind, m]
+        fall = fit.paired("reward_max", "reward_best", n_boot=n_boot)
         claims.append(Claim.judged(
             "Fig. 3b/d", CLAIMS["fig3_runs_away"],
-            f"{kind} {m:g} m, held-out: reward {est(best, 'reward').text()} at best ε = "
-            f"{chosen:g} m, {est(last, 'reward').text()} at ε = {eps_max:g} m (timeouts "
-            f"{100 * last['timed_out_mean']:.1f} %); in-sample best ε = {in_sample:g} m",
-            lower_than(est(last, "reward"), est(best, "reward")),
-            f"reward at ε = {eps_max:g} m vs the best ε ({held})"))
+            f"{kind} {m:g} m, cross-fitted: reward {fit.mean('reward_best'):.3f} at best ε = "
+            f"{fit.chosen_text}, {fit.mean('reward_max'):.3f} at ε = {eps_max:g} m (timeouts "
+            f"{100 * fit.mean('timed_out_max'):.1f} %), paired change {fall.text()}; "
+            f"in-sample best ε = {best_row(summary, kind, m)['eps']:g} m",
+            lower_than(fall, zero_ref),
+            f"the paired change in reward from the best ε ({held}) to ε = {eps_max:g} m, "
+            "vs 0"))
     return claims
 
 

@@ -39,6 +39,7 @@ from carrl.paper.protocol import CLAIMS, RobustnessGrid, with_unperturbed
 from carrl.paper.robustness_claims import (
     CYCLE,
     best_row,
+    cross_fit,
     fig3_claims,
     fig4_claims,
     line_beats_step,
@@ -241,9 +242,9 @@ def shrinking_gain(kind, m, eps):
 
 def test_strongest_compares_non_zero_magnitudes_only() -> None:
     rows = with_unperturbed(world(shrinking_gain))
-    choose, judge = (summarize(r, n_boot=N_BOOT) for r in split_episodes(rows))
     for kind in ("fgst", "uniform"):
-        judgement, gains = strongest_gain(judge, choose, kind)
+        judgement, gains = strongest_gain({m: cross_fit(rows, kind, m, max(GRID.eps))
+                                           for m in (0.0, *getattr(GRID, kind))})
         assert 0.0 not in gains and judgement.verdict == NOT
         # The old rule, with magnitude 0 (gain 0) among the compared: "partly" for free.
         summary = summarize(rows, n_boot=N_BOOT)
@@ -447,3 +448,22 @@ def test_differs_beyond_chance_says_every_verdict() -> None:
     for bad in ((5, 4), (-1, 4), (1, 0), (1.5, 4)):
         with pytest.raises(ValueError):
             differs_beyond_chance(*bad)
+
+
+def test_cross_fitting_judges_every_episode_once_at_the_other_halfs_choice() -> None:
+    frame = winners_curse(world(lambda kind, m, eps: 0.2 + 0.5 * m, reward_falls))
+    rows = with_unperturbed(frame)
+    fit = cross_fit(rows, "fgst", 0.23, max(GRID.eps))
+    # the lucky eps wins on the half it is lucky on; the other half chooses eps = 0
+    assert fit.chosen == (0.05, 0.0)
+    assert sorted(fit.rows["episode"]) == list(range(EPISODES))  # each episode judged once
+    choose, judge = split_episodes(rows[(rows["perturbation"] == "fgst")
+                                        & (rows["magnitude"] == 0.23)])
+    judged_second = fit.rows[fit.rows["episode"].isin(judge["episode"])]
+    expect = judge[judge["eps"] == 0.05].set_index("episode")["reward"]
+    np.testing.assert_array_equal(judged_second.set_index("episode")["reward_best"]
+                                  .loc[expect.index], expect)
+    change = fit.paired("reward_best", "reward_zero", n_boot=N_BOOT)
+    assert change.mean < 0  # judged without the luck, the lucky eps loses
+    with pytest.raises(ValueError, match="no sweep rows"):
+        cross_fit(rows, "pgd", 0.23, max(GRID.eps))
