@@ -22,7 +22,8 @@ class PerturbedObservation(gymnasium.Wrapper):
     ``info["true_obs"]`` and ``info["observed_obs"]`` hold both. Each reset starts a new episode
     key: ``reset(seed=s)`` makes it ``(s, 0)``, later resets ``(s, 1), (s, 2), ...``; pass
     ``options={"episode_key": (s, e)}`` to replay episode ``e`` of seed ``s`` of a sweep
-    (other options go to the wrapped env).
+    (other options go to the wrapped env, and so does the key where the env's ``reset_options``
+    name it).
 
     :param env: the environment to wrap.
     :param perturbation: what the agent's sensor does to each observation.
@@ -56,6 +57,8 @@ class PerturbedObservation(gymnasium.Wrapper):
         key = options.pop("episode_key", None)
         if key is not None:
             self._key = (int(key[0]), int(key[1]))
+            if "episode_key" in getattr(self.env.unwrapped, "reset_options", ()):
+                options["episode_key"] = self._key  # the env draws by episode too
         elif seed is not None:
             self._key = (int(seed), 0)
         else:

@@ -5,7 +5,8 @@ reference environment's rules). Importing the package registers its ``Domain``.
 - ``BatchedCollisionAvoidance``: N fixed episodes at once (evaluation);
   ``CollisionAvoidanceVecEnv``: an SB3 ``VecEnv`` with auto-reset (training).
 - ``paper_cases(seed, n)``: the paper's own test cases; ``test_cases(n, seed)``: our generator.
-- opponents ("static", "noncoop", "orca", "ga3c", "mixed"; extension point in ``opponents.py``).
+- opponents ("static", "noncoop", "orca", "ga3c", "mixed", and ours: "adversarial", the
+  reference environment's anti-collaborative ORCA agent; extension point in ``opponents.base``).
 - ``SENSED_POSITION``: what the sensor gets wrong (the other agent's position; the gap follows).
 """
 
@@ -55,6 +56,7 @@ from .opponents import (
     opponents_for_cases,
     register_opponent,
 )
+from .opponents.adversarial import ADVERSARIAL_C
 from .opponents.basic import ORCA_TIME_HORIZON
 from .opponents.ga3c import WEIGHTS_PATH as GA3C_WEIGHTS
 from .sensor import INDEPENDENT_GAP, POSITION_ONLY, SENSED_POSITION, SENSORS
@@ -95,7 +97,9 @@ __all__ = [
 
 CASE_SOURCES = ("paper", "generated")
 _CA_DEFAULTS = {"cases": "paper", "opponent": "mixed", "time_ratio": 8.0,
-                "orca_time_horizon": ORCA_TIME_HORIZON}
+                "orca_time_horizon": ORCA_TIME_HORIZON, "adversarial_c": ADVERSARIAL_C}
+"""The options of a sweep's ``env``; ``adversarial_c`` is the "adversarial" opponent's
+collaboration coefficient (``opponents.adversarial``), used only where that opponent plays."""
 
 
 def _ca_options(given: Mapping[str, Any]) -> dict[str, Any]:
@@ -109,6 +113,11 @@ def _ca_options(given: Mapping[str, Any]) -> dict[str, Any]:
                 math.isfinite(value) and value > 0):
             raise ValueError(f"{key} must be a positive number, got {value!r}")
         opts[key] = float(value)
+    c = opts["adversarial_c"]
+    if isinstance(c, bool) or not isinstance(c, int | float) or not (
+            math.isfinite(c) and -1 <= c <= 1):
+        raise ValueError(f"adversarial_c must be a number in [-1, 1], got {c!r}")
+    opts["adversarial_c"] = float(c)
     return opts
 
 
@@ -125,7 +134,8 @@ def _ca_keys(seeds: tuple[int, ...], episodes: int, opts: Mapping[str, Any]) -> 
 
 def _ca_batch(seeds: np.ndarray, episodes: np.ndarray,
               opts: Mapping[str, Any]) -> tuple[BatchedCollisionAvoidance, dict[str, Any]]:
-    """Episode ``(s, e)``: case ``e`` of seed ``s``; its opponent cycles with ``e``."""
+    """Episode ``(s, e)``: case ``e`` of seed ``s``; its opponent cycles with ``e``; the key
+    ``(s, e)`` seeds the opponent's draws."""
     names = opponents_for_cases(opts["opponent"], episodes)
     cases = np.empty((len(seeds), 2, 6))
     for s in np.unique(seeds):
@@ -138,8 +148,10 @@ def _ca_batch(seeds: np.ndarray, episodes: np.ndarray,
             cases[rows] = paper_cases(int(s), n)[episodes[rows]]
         else:
             cases[rows] = test_cases(n, int(s), opts["opponent"])[episodes[rows]]
-    env = BatchedCollisionAvoidance(cases, names, time_ratio=opts["time_ratio"],
-                                    orca_time_horizon=opts["orca_time_horizon"])
+    env = BatchedCollisionAvoidance(
+        cases, names, time_ratio=opts["time_ratio"], orca_time_horizon=opts["orca_time_horizon"],
+        opponent_options={"adversarial": {"c": opts["adversarial_c"]}},
+        keys=np.stack([seeds, episodes], axis=1).astype(np.int64))
     static = np.array([name == "static" for name in names])
     return env, {"opponent": names, "blocked": static & blocked_goal(cases)}
 

@@ -19,6 +19,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from . import dynamics as dyn
 from .cases import draw_case
+from .opponents.adversarial import check_keys
 from .opponents.base import Opponent, make_opponent, opponents_for_cases
 from .opponents.basic import ORCA_TIME_HORIZON
 
@@ -113,13 +114,16 @@ class BatchedCollisionAvoidance:
     :param opponents: one name for all, "mixed" (case i faces
         ``MIXED_CYCLE[case_indices[i] % len]``) or a list of N names.
     :param time_ratio: the time limit over the straight-line travel time, > 0.
-    :param orca_time_horizon: ORCA's time horizon (s).
+    :param orca_time_horizon: ORCA's time horizon (s), also the "adversarial" agent's.
     :param opponent_options: ``{name: constructor kwargs}`` for the opponents.
     :param getting_close_penalty: the reference env's ``-0.1 - gap/2`` when the surface gap is
         at most 0.2 m.
     :param time_penalty: subtracted from each step's reward, >= 0.
     :param record: keep every step's positions for ``trajectories()``.
     :param case_indices: the cases' indices for "mixed" (default ``0 .. N - 1``).
+    :param keys: ``(N, 2)`` the episodes' keys ``(seed, episode)``, non-negative ints, which
+        seed the draws of opponents that draw (the "adversarial" agent); default
+        ``(0, case_indices)``.
     """
 
     def __init__(
@@ -134,6 +138,7 @@ class BatchedCollisionAvoidance:
         time_penalty: float = 0.0,
         record: bool = False,
         case_indices: Sequence[int] | None = None,
+        keys: np.ndarray | None = None,
     ) -> None:
         self.cases = dyn.validate_cases(cases).copy()  # ours: reset_episodes writes into it
         n = self.cases.shape[0]
@@ -147,13 +152,16 @@ class BatchedCollisionAvoidance:
         self.getting_close_penalty = bool(getting_close_penalty)
         self.time_penalty = float(time_penalty)
         self.record = bool(record)
-        self._options: dict[str, dict[str, Any]] = {"orca": {"time_horizon": orca_time_horizon}}
+        self._options: dict[str, dict[str, Any]] = {
+            name: {"time_horizon": orca_time_horizon} for name in ("orca", "adversarial")}
         for name, opts in (opponent_options or {}).items():
             self._options.setdefault(name, {}).update(opts)
         indices = np.arange(n) if case_indices is None else np.asarray(case_indices)
         if indices.shape != (n,):
             raise ValueError(f"case_indices must have length {n}, got shape {indices.shape}")
         self.opponent_names = np.array(opponents_for_cases(opponents, indices), dtype=object)
+        self.keys = check_keys(np.stack([np.zeros(n, np.int64), indices], axis=1)
+                               if keys is None else keys, n).copy()
         self._opponents: dict[str, Opponent] = {}
         for name in dict.fromkeys(self.opponent_names):
             self._get_opponent(name)
@@ -194,12 +202,12 @@ class BatchedCollisionAvoidance:
         for name, opp in self._opponents.items():
             idx = np.flatnonzero(self.opponent_names == name)
             if len(idx):
-                opp.reset(self.state, idx)
+                opp.reset(self.state, idx, self.keys[idx])
         self._obs = dyn.observe(self.state)
         return self._obs.copy()
 
     def reset_episodes(
-        self, idx: np.ndarray, cases: np.ndarray, opponents: Sequence[str]
+        self, idx: np.ndarray, cases: np.ndarray, opponents: Sequence[str], keys: np.ndarray
     ) -> np.ndarray:
         """Restart episodes ``idx`` with new ``cases`` (k, 2, 6) and concrete ``opponents``.
 
@@ -208,6 +216,7 @@ class BatchedCollisionAvoidance:
         :param idx: ``(k,)`` the episodes to restart.
         :param cases: ``(k, 2, 6)`` their new cases.
         :param opponents: ``k`` registered opponent names (not "mixed").
+        :param keys: ``(k, 2)`` the new episodes' keys ``(seed, episode)``.
         """
         self._require_reset()
         if self.record:
@@ -219,16 +228,19 @@ class BatchedCollisionAvoidance:
         names = np.array(opponents_for_cases(list(opponents), range(len(idx))), dtype=object)
         if cases.shape[0] != len(idx) or len(names) != len(idx):
             raise ValueError("reset_episodes needs one case and one opponent per index")
+        keys = check_keys(keys, len(idx))
         fresh = dyn.initial_state(cases, self.time_ratio, self._static_mask(names))
         s = self.state
         s.put(idx, fresh)
         self.cases[idx] = cases
         self.opponent_names[idx] = names
+        self.keys[idx] = keys
         for flag in (self.reached_goal, self.collided, self.timed_out):
             flag[idx] = False
         self.episode_step[idx] = 0
         for name in dict.fromkeys(names):
-            self._get_opponent(name).reset(s, idx[names == name])
+            sel = names == name
+            self._get_opponent(name).reset(s, idx[sel], keys[sel])
         self._obs[idx] = dyn.observe(s.take(idx))
         return self._obs[idx].copy()
 
@@ -368,8 +380,9 @@ class CollisionAvoidanceVecEnv(VecEnv):
 
     Cases are drawn in sequence from ``default_rng(seed)`` (so ``test_cases(k, seed)`` are the
     first k episodes); under ``opponent="mixed"`` the k-th drawn case faces
-    ``MIXED_CYCLE[k % len]``. On an episode's end, ``infos[i]`` carries ``terminal_observation``
-    and ``TimeLimit.truncated`` (SB3's conventions) and the slot restarts at once.
+    ``MIXED_CYCLE[k % len]``; its episode key is ``(seed, k)``. On an episode's end, ``infos[i]``
+    carries ``terminal_observation`` and ``TimeLimit.truncated`` (SB3's conventions) and the slot
+    restarts at once.
 
     :param num_envs: the number of episode slots, >= 1.
     :param opponent: an opponent name, "mixed", or one name per slot.
@@ -402,15 +415,17 @@ class CollisionAvoidanceVecEnv(VecEnv):
         super().__init__(num_envs, observation_space(), gym.spaces.Discrete(len(dyn.ACTIONS)))
         self._actions: np.ndarray | None = None
 
-    def _draw(self, k: int) -> tuple[np.ndarray, list[str]]:
-        names = opponents_for_cases(self.opponent, range(self._case_count, self._case_count + k))
+    def _draw(self, k: int) -> tuple[np.ndarray, list[str], np.ndarray]:
+        count = np.arange(self._case_count, self._case_count + k)
+        names = opponents_for_cases(self.opponent, count)
         cases = np.stack([draw_case(self._rng, name)[0] for name in names])
         self._case_count += k
-        return cases, names
+        return cases, names, np.stack([np.full(k, self._seed), count], axis=1)
 
     def _new_batch(self, n: int) -> BatchedCollisionAvoidance:
-        cases, names = self._draw(n)
-        return BatchedCollisionAvoidance(cases, names, self.time_ratio, **self._env_kwargs)
+        cases, names, keys = self._draw(n)
+        return BatchedCollisionAvoidance(cases, names, self.time_ratio, keys=keys,
+                                         **self._env_kwargs)
 
     @property
     def batch(self) -> BatchedCollisionAvoidance:
@@ -420,7 +435,8 @@ class CollisionAvoidanceVecEnv(VecEnv):
     def reset(self) -> np.ndarray:
         """Draw ``num_envs`` fresh cases (re-seeded if ``seed()`` was called) and start them."""
         if self._seeds[0] is not None:
-            self._rng = np.random.default_rng(self._seeds[0])
+            self._seed = int(self._seeds[0])
+            self._rng = np.random.default_rng(self._seed)
             self._case_count = 0
             self._batch = self._new_batch(self.num_envs)
         elif self._batch.state is not None:  # a reset after play: fresh cases
@@ -457,8 +473,8 @@ class CollisionAvoidanceVecEnv(VecEnv):
                 "opponent": str(info["opponent"][i]),
             }
         if len(ended):
-            cases, names = self._draw(len(ended))
-            obs[ended] = self._batch.reset_episodes(ended, cases, names)
+            cases, names, keys = self._draw(len(ended))
+            obs[ended] = self._batch.reset_episodes(ended, cases, names, keys)
         return obs, reward.astype(np.float32), dones, infos
 
     def close(self) -> None:

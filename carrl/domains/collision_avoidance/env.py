@@ -21,12 +21,13 @@ from carrl.domains.collision_avoidance.figures import draw_trajectory
 from . import dynamics as dyn
 from .batched import BatchedCollisionAvoidance, Trajectory, observation_space
 from .cases import draw_case
+from .opponents.adversarial import check_keys
 from .opponents.base import check_opponent, opponents_for_cases
 from .opponents.basic import ORCA_TIME_HORIZON
 
 __all__ = ["CollisionAvoidanceEnv"]
 
-_OPTION_KEYS = {"agents", "opponent"}
+_OPTION_KEYS = {"agents", "opponent", "episode_key"}
 
 
 class CollisionAvoidanceEnv(gym.Env):
@@ -35,6 +36,9 @@ class CollisionAvoidanceEnv(gym.Env):
     ``reset(seed=s)`` restarts the case stream (the k-th episode is ``test_cases(k + 1, s)[k]``);
     ``reset(options={"agents": [[sx, sy, gx, gy, pref_speed, radius], [...]], "opponent":
     "orca"})`` plays an exact scenario. Reward: +1 at the goal, -0.25 on collision, else 0.
+    The k-th episode since ``reset(seed=s)`` has the episode key ``(s, k)`` (an opponent that
+    draws, "adversarial", seeds its draws with it); ``options={"episode_key": (s, e)}`` sets it,
+    to replay episode ``e`` of seed ``s`` of a sweep.
 
     :param opponent: "static", "noncoop", "orca", any registered name, or "mixed" (the episode
         after the k-th reset since seeding faces ``MIXED_CYCLE[k % len]``).
@@ -48,6 +52,8 @@ class CollisionAvoidanceEnv(gym.Env):
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1 / dyn.DT))}
+    reset_options = frozenset(_OPTION_KEYS)
+    """The options ``reset`` takes (``PerturbedObservation`` forwards ``episode_key``)."""
 
     def __init__(
         self,
@@ -79,6 +85,7 @@ class CollisionAvoidanceEnv(gym.Env):
         self.observation_space = observation_space()
         self.action_space = gym.spaces.Discrete(len(dyn.ACTIONS))
         self._case_rng: np.random.Generator | None = None
+        self._key_seed = 0
         self.case_index = -1
         self._batch: BatchedCollisionAvoidance | None = None
         self._perception: tuple[np.ndarray, np.ndarray | None] | None = None
@@ -97,7 +104,8 @@ class CollisionAvoidanceEnv(gym.Env):
         """Start the next episode: the next drawn case, or ``options["agents"]`` (class docstring).
 
         :param seed: restarts the case stream (and gymnasium's ``np_random``).
-        :param options: ``"agents"`` (a ``(2, 6)`` case) and ``"opponent"``; nothing else.
+        :param options: ``"agents"`` (a ``(2, 6)`` case), ``"opponent"`` and ``"episode_key"``
+            (``(seed, episode)``, non-negative ints); nothing else.
         """
         super().reset(seed=seed)
         options = dict(options or {})
@@ -108,6 +116,10 @@ class CollisionAvoidanceEnv(gym.Env):
             )
         if seed is not None or self._case_rng is None:
             self._case_rng = np.random.default_rng(seed)
+            # the episode keys' seed: reset's seed, or (unseeded) one drawn from the entropy
+            # that seeded gymnasium's np_random
+            self._key_seed = int(seed) if seed is not None else \
+                int(self.np_random.integers(2**31))
             self.case_index = -1
         if "agents" in options:
             try:
@@ -120,12 +132,16 @@ class CollisionAvoidanceEnv(gym.Env):
                     f"got shape {case.shape}"
                 )
             dyn.validate_cases(case)
+        key = np.array([[self._key_seed, self.case_index + 1]])
+        if "episode_key" in options:
+            key = check_keys(np.asarray(options["episode_key"]).reshape(1, -1), 1)
         name = opponents_for_cases(options.get("opponent", self.opponent), [self.case_index + 1])[0]
         if "agents" not in options:
             case = draw_case(self._case_rng, name)[0]  # static opponents get static cases
         self.case_index += 1  # only once the options are known to be valid
         self._batch = BatchedCollisionAvoidance(
-            case[None], name, self.time_ratio, record=True, **self._batch_kwargs
+            case[None], name, self.time_ratio, record=True,
+            keys=key, **self._batch_kwargs
         )
         obs = self._batch.reset()[0]
         self._perception = None

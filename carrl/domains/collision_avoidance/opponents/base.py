@@ -57,11 +57,14 @@ class Opponent:
     name: str = ""
     moves: bool = True
 
-    def reset(self, state: State, idx: np.ndarray) -> None:
-        """Hook called when episodes ``idx`` start (for opponents that keep memory).
+    def reset(self, state: State, idx: np.ndarray, keys: np.ndarray | None = None) -> None:
+        """Hook called when episodes ``idx`` start (for opponents that keep memory or draw).
 
         :param state: the batch's state.
         :param idx: the episodes starting.
+        :param keys: ``(len(idx), 2)`` their episode keys ``(seed, episode)``: an opponent that
+            draws at random seeds its draws with them, so an episode's draws do not depend on
+            its batch.
         """
 
     def commands(self, state: State, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

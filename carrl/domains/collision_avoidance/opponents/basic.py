@@ -15,7 +15,7 @@ import pyrvo
 from carrl.domains.collision_avoidance.dynamics import DT, State, ego_frame, wrap
 from carrl.domains.collision_avoidance.opponents.base import Opponent, register_opponent
 
-__all__ = ["ORCA", "ORCA_TIME_HORIZON", "NonCooperative", "Static"]
+__all__ = ["ORCA", "ORCA_TIME_HORIZON", "NonCooperative", "Static", "displacement_command"]
 
 ORCA_TIME_HORIZON = 1.0
 """ORCA's time horizon (s) by default: the setting the paper's network was trained against in the
@@ -111,13 +111,29 @@ class ORCA(Opponent):
             sim.do_step()
             p = sim.get_agent_position(1)
             new_pos[k] = (p.x, p.y)
-        disp = new_pos - state.pos[idx, 1]
-        dheading = wrap(np.arctan2(disp[:, 1], disp[:, 0]) - state.heading[idx, 1])
-        speed = np.hypot(disp[:, 0], disp[:, 1]) / DT
-        too_sharp = np.abs(dheading) > self.max_turn
-        dheading = np.where(too_sharp, np.sign(dheading) * self.max_turn, dheading)
-        speed = np.where(too_sharp, 0.0, speed)
-        return speed, dheading
+        return displacement_command(new_pos, state.pos[idx, 1], state.heading[idx, 1],
+                                    self.max_turn)
+
+
+def displacement_command(new_pos: np.ndarray, pos: np.ndarray, heading: np.ndarray,
+                         max_turn: float) -> tuple[np.ndarray, np.ndarray]:
+    """The reference's RVO agents' command to reach RVO2's new position: ``(speed, dheading)``.
+
+    Heading of the displacement, speed ``|displacement| / dt``; a heading change beyond
+    ``max_turn`` becomes a turn of ``+-max_turn`` in place (speed 0). A zero displacement has
+    heading 0 (``arctan2(0, 0)``), as in the reference.
+
+    :param new_pos: (k, 2) the position after the RVO2 step.
+    :param pos: (k, 2) the position before it.
+    :param heading: (k,) the current heading.
+    :param max_turn: the largest heading change taken while moving (rad).
+    """
+    disp = new_pos - pos
+    dheading = wrap(np.arctan2(disp[:, 1], disp[:, 0]) - heading)
+    speed = np.hypot(disp[:, 0], disp[:, 1]) / DT
+    too_sharp = np.abs(dheading) > max_turn
+    dheading = np.where(too_sharp, np.sign(dheading) * max_turn, dheading)
+    return np.where(too_sharp, 0.0, speed), dheading
 
 
 
