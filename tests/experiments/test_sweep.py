@@ -66,7 +66,8 @@ def _replay(net, cfg: SweepConfig, row: pd.Series) -> tuple[float, int, bool, bo
                              pgd_steps=cfg.pgd_steps)
     env = PerturbedObservation(
         gymnasium.make(CA, opponent=row.opponent, time_ratio=opts["time_ratio"],
-                       orca_time_horizon=opts["orca_time_horizon"]), pert)
+                       orca_time_horizon=opts["orca_time_horizon"],
+                       opponent_options={"adversarial": {"c": opts["adversarial_c"]}}), pert)
     policy = CARRLPolicy(net, float(row.eps), sensor=SENSED_POSITION, method=cfg.method)
     obs, _ = env.reset(options={"agents": case, "episode_key": (int(row.seed),
                                                                 int(row.episode))})
@@ -78,6 +79,27 @@ def _replay(net, cfg: SweepConfig, row: pd.Series) -> tuple[float, int, bool, bo
         steps += 1
         done = terminated or truncated
     return total, steps, info["collided"], info["reached_goal"]
+
+
+@pytest.mark.slow
+def test_adversarial_sweep_rows_replay_with_the_single_env() -> None:
+    """The adversarial-agent sweeps of page 10 (ours), each c, with and without FGST: every
+    row equals the gymnasium env replaying the episode by its key (the agent's draws are the
+    episode's)."""
+    net = load_model("collision-avoidance")
+    collided = []
+    for c in (-0.25, -0.5, -1.0):
+        cfg = SweepConfig(net, eps=(0.1,), perturbations={"none": [0.0], "fgst": [0.23]},
+                          seeds=(0,), episodes=3,  # short episodes: ~500 steps in all
+                          env={"opponent": "adversarial", "adversarial_c": c})
+        df = sweep(cfg, cache=False, progress=False)
+        assert set(df.opponent) == {"adversarial"}
+        for row in df.itertuples():
+            reward, steps, collided_, reached = _replay(net, cfg, row)
+            assert (row.reward, row.steps, row.collided, row.reached_goal) == (
+                reward, steps, collided_, reached), (c, row)
+        collided.append(df.collided.sum())
+    assert sum(collided) > 0
 
 
 @pytest.mark.slow
