@@ -26,6 +26,7 @@ from repo import ROOT  # tests/repo.py
 
 from carrl.experiments.results import load_results as load_shipped_rows
 from carrl.models import shipped as shipped_model
+from carrl.paper.adversarial_agents import adversarial_grid, verdict
 from carrl.paper.claims import VERDICTS
 from carrl.paper.protocol import grid, swaps
 from carrl.study.results import load_study
@@ -320,6 +321,48 @@ def check_09(numbers: dict, claims: list[dict], out: Path) -> None:
     assert (out / "recordings" / numbers["recording"]).stat().st_size > 1000
 
 
+def check_10(numbers: dict, claims: list[dict], out: Path) -> None:
+    g = adversarial_grid("smoke")
+    assert numbers["mode"] == "smoke" and numbers["grid"]["eps"] == list(g.eps)
+    assert numbers["grid"]["coefficients"] == list(g.coefficients)
+    per_point = len(g.seeds) * g.episodes
+    points = len(g.eps) * len(g.coefficients) * 2  # none and FGST
+    assert numbers["episodes"] == per_point * points
+    assert numbers["selection_episodes_total"] == len(g.selection_seeds) * \
+        g.selection_episodes * points
+    curves = numbers["curves"]
+    assert len(curves) == points
+    for row in curves:
+        assert row["n"] == per_point
+        assert 0 <= row["collided_lo"] <= row["collided_mean"] <= row["collided_hi"] <= 1
+        assert -0.25 <= row["reward_lo"] <= row["reward_mean"] <= row["reward_hi"] <= 1
+    effects = numbers["effects"]
+    assert {(e["c"], e["perturbation"]) for e in effects} == {
+        (c, k) for c in g.coefficients for k in ("none", "fgst")}
+    for effect in effects:
+        c, kind = effect["c"], effect["perturbation"]
+        # eps* is the selection episodes' best mean reward (the smallest eps on a tie)
+        chosen = _rows(numbers, "selection_reward", c=c, perturbation=kind)
+        best = max(r["reward"] for r in chosen)
+        assert effect["eps_star"] == min(r["eps"] for r in chosen if r["reward"] == best)
+        mean, lo, hi = effect["diff_reward"]
+        assert lo <= mean <= hi and effect["verdict"] == verdict(lo, hi)
+        assert effect["n"] == per_point
+        # the same episodes' mean, summed in another order: per_point roundings of 2^-53
+        sums = 4 * per_point * 2.0**-53
+        for policy, eps in (("dqn", 0.0), ("carrl", effect["eps_star"])):
+            (curve,) = _rows(numbers, "curves", c=c, perturbation=kind, eps=eps)
+            assert effect[f"{policy}_reward"] == pytest.approx(curve["reward_mean"], abs=sums)
+            assert effect[f"{policy}_collided"] == pytest.approx(curve["collided_mean"],
+                                                                 abs=sums)
+        if effect["eps_star"] == 0:
+            assert effect["diff_reward"] == [0.0, 0.0, 0.0]
+        assert f"c = {c:g}" in numbers["answer"]
+    assert len(numbers["adversary_step"]) == len(g.coefficients)
+    assert claims == []
+    assert (out / "figures" / "10_adversarial_curves.png").is_file()
+
+
 RECORD_CHECKS: dict[str, Callable[[dict, list[dict], Path], None]] = {
     "01_certified_bounds": check_01,
     "02_training": check_02,
@@ -330,11 +373,12 @@ RECORD_CHECKS: dict[str, Callable[[dict, list[dict], Path], None]] = {
     "07_runtime": check_07,
     "08_tightness": check_08,
     "09_highway": check_09,
+    "10_adversarial_agents": check_10,
 }
 
 
 def test_every_notebook_is_found() -> None:
-    assert len(SOURCES) == 9, [path.name for path in SOURCES]
+    assert len(SOURCES) == 10, [path.name for path in SOURCES]
 
 
 @pytest.mark.notebook
