@@ -266,6 +266,9 @@ def _add_sweep(commands: argparse._SubParsersAction) -> None:
                         help="collision avoidance: the other agent (default: mixed)")
     parser.add_argument("--cases", choices=("paper", "generated"), default=None,
                         help="collision avoidance: the paper's cases (default) or ours")
+    parser.add_argument("--adversarial-c", type=float, default=None,
+                        help="collision avoidance: the adversarial agent's collaboration "
+                             "coefficient in [-1, 1] (default -0.5; with --opponent adversarial)")
     parser.add_argument("--method", choices=METHODS, default="fast-lin",
                         help="bound method (fast-lin: the paper's)")
     parser.add_argument("--jobs", type=_jobs, default=1,
@@ -294,7 +297,8 @@ def _sweep(args: argparse.Namespace) -> None:
         raise ValueError(f"--domain is needed for a model file ({args.model}); one of "
                          f"{domain_names()}")
     domain = get_domain(args.domain or SHIPPED[args.model].domain).name
-    env = {key: value for key, value in (("opponent", args.opponent), ("cases", args.cases))
+    env = {key: value for key, value in (("opponent", args.opponent), ("cases", args.cases),
+                                         ("adversarial_c", args.adversarial_c))
            if value is not None}
     config = SweepConfig(args.model, domain, eps=args.eps, perturbations=args.perturbation,
                          seeds=args.seeds, episodes=args.episodes, method=args.method, env=env)

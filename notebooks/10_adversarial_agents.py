@@ -157,8 +157,8 @@ fig
 # ## The verdict: CARRL(ε\*) against the DQN, paired by episode
 #
 # Per `c` and perturbation: ε\* (chosen on the selection episodes), the DQN's and CARRL's mean
-# reward and collision rate on the judged episodes, the paired differences with their 95 %
-# intervals, and the rule's verdict (on the reward difference).
+# reward, collision and timeout rates on the judged episodes, the paired differences with their
+# 95 % intervals, and the rule's verdict (on the reward difference).
 
 # %%
 effects = []
@@ -184,10 +184,13 @@ shown = pd.DataFrame({
     "DQN collisions %": 100 * effects["dqn_collided"],
     "CARRL collisions %": 100 * effects["carrl_collided"],
     "Δ collisions % [95 % CI]": [interval(r, "collided", 100, 1) for _, r in effects.iterrows()],
+    "DQN timeouts %": 100 * effects["dqn_timed_out"],
+    "CARRL timeouts %": 100 * effects["carrl_timed_out"],
     "verdict": effects["verdict"],
 }).set_index(["c", "sensor error"])
 display(table(shown, digits={"ε* (m)": 3, "DQN reward": 3, "CARRL reward": 3,
-                             "DQN collisions %": 1, "CARRL collisions %": 1}, index=True))
+                             "DQN collisions %": 1, "CARRL collisions %": 1,
+                             "DQN timeouts %": 1, "CARRL timeouts %": 1}, index=True))
 
 
 PHRASES = {"helps": "**helps**", "no clear effect": "has **no clear effect**",
@@ -208,7 +211,22 @@ answer = (
     "**Answer, by the rule above.** Against adversarial behaviour alone (no sensor error), "
     f"certified robustness to observation error {sentence('none')}. Against adversarial "
     f"behaviour *and* the FGST attack on the observations, it {sentence('fgst')}.")
-display(Markdown(answer))
+
+
+def fewer_collisions(kind: str) -> str:
+    rows = effects[effects["perturbation"] == kind]
+    groups = {"lower": rows["diff_collided_hi"] < 0, "higher": rows["diff_collided_lo"] > 0}
+    groups["not clearly different"] = ~(groups["lower"] | groups["higher"])
+    return "; ".join(f"{what} for c = {', '.join(f'{c:g}' for c in rows.loc[mask, 'c'])}"
+                     for what, mask in groups.items() if mask.any())
+
+
+collisions = (
+    "Collisions (beside the verdict, by the same kind of interval): CARRL's collision rate is "
+    f"{fewer_collisions('none')} without sensor error, and {fewer_collisions('fgst')} under "
+    "FGST. The reward is goals - 0.25 x collisions: a collision avoided adds 1.25 if the "
+    "episode reaches the goal instead and 0.25 if it times out; the timeout columns show which.")
+display(Markdown(answer + "\n\n" + collisions))
 
 # %% [markdown]
 # ## Deviations from the reference environment
@@ -230,7 +248,7 @@ display(Markdown(answer))
 def plain_effect(row: pd.Series) -> dict:
     out = {"c": float(row["c"]), "perturbation": row["perturbation"],
            "eps_star": float(row["eps_star"]), "n": int(row["n"]), "verdict": row["verdict"]}
-    for metric in ("reward", "collided"):
+    for metric in ("reward", "collided", "timed_out"):
         out[f"dqn_{metric}"] = float(row[f"dqn_{metric}"])
         out[f"carrl_{metric}"] = float(row[f"carrl_{metric}"])
         out[f"diff_{metric}"] = [float(row[f"diff_{metric}_{s}"]) for s in ("mean", "lo", "hi")]
@@ -254,6 +272,7 @@ record = {
                        "collided_hi", "reward_mean", "reward_lo", "reward_hi"]],
     "adversary_step": step_rows,
     "answer": answer,
+    "collisions": collisions,
 }
 write_record(out_dir, "10_adversarial_agents", record)
 

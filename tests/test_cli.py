@@ -310,10 +310,14 @@ def test_sweep_parquet_and_bad_input(tmp_path: Path, capsys: pytest.CaptureFixtu
     out = tmp_path / "rows.parquet"
     argv = ["sweep", str(model), "--domain", "collision-avoidance", "--eps", "0.1",
             "--perturbation", "fgst:0.23", "--seeds", "0", "--episodes", "2", "--opponent",
-            "noncoop", "--no-cache", "--out", str(out)]
+            "adversarial", "--adversarial-c", "-1", "--no-cache", "--out", str(out)]
     assert main(argv) == 0
     df = pd.read_parquet(out)
     assert len(df) == 2 and set(df["perturbation"]) == {"fgst"} and set(df["eps"]) == {0.1}
+    assert set(df["opponent"]) == {"adversarial"}
+    assert main(["sweep", "collision-avoidance", "--opponent", "adversarial",
+                 "--adversarial-c", "2", "--episodes", "1"]) == 2
+    assert "adversarial_c must be a number in [-1, 1]" in capsys.readouterr().err
     assert main(["sweep", str(model), "--episodes", "1"]) == 2
     assert "--domain is needed" in capsys.readouterr().err
     with pytest.raises(SystemExit):

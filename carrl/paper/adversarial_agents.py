@@ -151,7 +151,8 @@ def _paired(rows: pd.DataFrame, kind: str, eps: float, metric: str) -> np.ndarra
 def paired_effects(evaluation: pd.DataFrame, eps_star: Mapping[str, float], *,
                    seed: int = 0) -> pd.DataFrame:
     """Per perturbation kind: the DQN, CARRL at ``eps_star[kind]``, their paired differences in
-    reward and collisions with 95 % bootstrap intervals, and ``verdict`` on the reward's.
+    reward, collisions and timeouts with 95 % bootstrap intervals, and ``verdict`` on the
+    reward's.
 
     :param evaluation: sweep rows of the evaluation episodes (one ``c``).
     :param eps_star: CARRL's eps per kind (``select_eps`` on other episodes).
@@ -166,7 +167,7 @@ def paired_effects(evaluation: pd.DataFrame, eps_star: Mapping[str, float], *,
             raise ValueError(f"the DQN's and CARRL's episodes of {kind!r} (eps {eps}) are not "
                              "the same episodes: a paired difference needs both")
         row: dict[str, Any] = {"perturbation": kind, "eps_star": eps, "n": len(keys[0])}
-        for metric in ("reward", "collided"):
+        for metric in ("reward", "collided", "timed_out"):
             dqn, carrl = (_paired(evaluation, kind, e, metric) for e in (0.0, eps))
             row[f"dqn_{metric}"] = float(dqn.mean())
             row[f"carrl_{metric}"] = float(carrl.mean())
@@ -215,6 +216,8 @@ def adversarial_curves(summary: pd.DataFrame, eps_star: Mapping[tuple[float, str
             ax.set_ylabel(label)
             ax.set_title(f"({next(letters)}) {label.split(' (')[0]}, {title}",
                          fontsize="medium")
-            ax.legend(title="adversarial agent (circle: chosen eps)", fontsize="small",
-                      title_fontsize="small")
+    handles, names = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, names, loc="outside lower center", ncols=len(coefficients),
+               title="adversarial agent (circled: the eps chosen on the selection episodes)",
+               fontsize="small", title_fontsize="small")
     return fig

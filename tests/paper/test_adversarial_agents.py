@@ -28,7 +28,7 @@ def rows(reward_by_eps: dict[float, np.ndarray], kind: str = "none",
         collided = np.zeros(n, bool) if collided_by_eps is None else collided_by_eps[eps]
         out.append(pd.DataFrame({"perturbation": kind, "eps": eps, "seed": np.arange(n) % 2,
                                  "episode": np.arange(n) // 2, "reward": reward,
-                                 "collided": collided}))
+                                 "collided": collided, "timed_out": ~collided & (reward == 0)}))
     return pd.concat(out, ignore_index=True)
 
 
