@@ -8,7 +8,7 @@ the rerun recordings).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -105,6 +105,7 @@ def rollout(
     eps: Any = None,
     time_ratio: float = 8.0,
     orca_time_horizon: float = ORCA_TIME_HORIZON,
+    opponent_options: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> Trajectories:
     """Run N collision-avoidance episodes with full per-step records (see ``Trajectories``).
 
@@ -116,18 +117,21 @@ def rollout(
     :param cases: ``(N, 2, 6)`` test cases.
     :param opponents: one opponent name, "mixed", or one name per case.
     :param perturbation: what the sensor gets wrong (None: nothing).
-    :param keys: ``(N, 2)`` episode keys of the noise streams (default ``(0, i)``).
+    :param keys: ``(N, 2)`` episode keys of the noise streams and of the opponents' draws
+        (default ``(0, i)``).
     :param eps: the policy's radius per episode, ``(N,)`` or ``(N, k)`` sensor errors (default
         the policy's own).
     :param time_ratio: the time limit over the straight-line travel time.
     :param orca_time_horizon: ORCA's time horizon (s).
+    :param opponent_options: ``{name: constructor kwargs}`` (e.g. ``{"adversarial": {"c": -1}}``).
     """
     carrl = as_policy(policy)
     if eps is not None and np.ndim(eps) == 1:  # one value per episode: a column (N, 1)
         eps = np.asarray(eps, dtype=np.float64)[:, None]
     cases = validate_cases(cases)
     env = BatchedCollisionAvoidance(cases, opponents, time_ratio=time_ratio,
-                                    orca_time_horizon=orca_time_horizon)
+                                    orca_time_horizon=orca_time_horizon,
+                                    opponent_options=opponent_options, keys=keys)
     result = run_episodes(env, carrl, perturbation, keys=keys, eps=eps,
                           default_action=len(ACTIONS) // 2, record=True,
                           record_info=("positions",))
