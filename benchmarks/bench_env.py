@@ -1,7 +1,9 @@
 """Steps per second: single gymnasium env vs the batched numpy env (N = 1, 64, 512).
 
 Why: evaluation sweeps run hundreds of thousands of episodes; the batched twin must make that
-cheap. Target: batched at N = 512 >= 50x the single env's steps/s with "noncoop".
+cheap. Target: batched at N = 512 >= 50x the single env's steps/s with "noncoop". "orca" steps
+pyrvo once per episode in a Python loop; "adversarial" (ours, c = -0.5) is RVO2's step in numpy
+over the batch (``opponents.rvo2_numpy``).
 All numbers come from one run on one thread, measured side by side; a "step" is one episode
 advancing by dt (finished, frozen episodes are not counted). Two RL-agent policies:
 "random" (uniform actions: many episodes run to their time limit, so a batch spends its last
@@ -72,7 +74,7 @@ def main() -> None:
     configs = [("single", 0)] + [(f"batched N={n}", n) for n in (1, 64, 512)]
     print(f"{'policy':>7} {'opponent':>9} {'env':>14} {'steps/s':>12} {'x single':>9}")
     for policy in ("random", "goal"):
-        for opponent in ("noncoop", "orca"):
+        for opponent in ("noncoop", "orca", "adversarial"):
             best = [0.0] * len(configs)
             for _ in range(args.repeats):  # interleaved: load changes hit every config alike
                 for k, (_, n) in enumerate(configs):
