@@ -222,10 +222,11 @@ def fewer_collisions(kind: str) -> str:
 
 
 collisions = (
-    "Collisions (beside the verdict, by the same kind of interval): CARRL's collision rate is "
-    f"{fewer_collisions('none')} without sensor error, and {fewer_collisions('fgst')} under "
-    "FGST. The reward is goals - 0.25 x collisions: a collision avoided adds 1.25 if the "
-    "episode reaches the goal instead and 0.25 if it times out; the timeout columns show which.")
+    "Collisions (beside the verdict, by the same kind of interval): without sensor error, "
+    f"CARRL's collision rate is {fewer_collisions('none')}; under FGST it is "
+    f"{fewer_collisions('fgst')}. The reward is goals - 0.25 x collisions: a collision "
+    "avoided adds 1.25 if the episode reaches the goal instead and 0.25 if it times out; the "
+    "timeout columns show which.")
 display(Markdown(answer + "\n\n" + collisions))
 
 # %% [markdown]
