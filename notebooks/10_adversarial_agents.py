@@ -65,6 +65,8 @@ import pandas as pd
 import torch
 from IPython.display import Markdown, display
 
+from carrl.domains.collision_avoidance.dynamics import DT
+from carrl.domains.collision_avoidance.opponents.basic import ORCA_TIME_HORIZON
 from carrl.domains.collision_avoidance.opponents.rvo2_numpy import orca_step
 from carrl.experiments.stats import summarize
 from carrl.experiments.sweep import sweep
@@ -105,11 +107,11 @@ display(Markdown(
 # One RVO2 step of the adversarial regime on 20,000 random separated pairs (positions in an 8 m
 # square, radii 0.2-0.8 m, speeds 0.5-2 m/s, random velocities): both inward legs pass through
 # `v_o + (p_o - p)`, not through the velocity obstacle's apex `v_o`, so the feasible set is the
-# cone shifted by the relative position; the preferred velocity lies inside it only when the
-# agents are closer than about `|c|` metres. Mostly the linear program is infeasible, and
-# RVO2's fallback (`linearProgram3`) returns a velocity at full speed that least violates the
-# legs. The table counts how often, and how often `|c|` changes the chosen velocity at all: past
-# the regime's probability, `c` barely matters.
+# cone shifted by the relative position; the preferred velocity `v_o + |c| (p_o - p) / |p_o - p|`
+# lies inside it only when the centres are at most `|c|` metres apart. Mostly the linear program
+# is infeasible, and RVO2's fallback (`linearProgram3`) returns a velocity at full speed that
+# least violates the legs. The table counts how often, and how often `|c|` changes the chosen
+# velocity at all: past the regime's probability, `c` barely matters.
 
 # %%
 rng = np.random.default_rng(0)
@@ -123,7 +125,8 @@ apart = np.hypot(rel[:, 0], rel[:, 1]) > radius.sum(axis=1)
 chosen = {}
 step_rows = []
 for c in GRID.coefficients:
-    _, v, infeasible = orca_step(pos, vel, np.zeros((n_pairs, 2)), radius, vmax, c, 1.0, 0.2)
+    _, v, infeasible = orca_step(pos, vel, np.zeros((n_pairs, 2)), radius, vmax, c,
+                                 ORCA_TIME_HORIZON, DT)
     chosen[c] = v
     full_speed = np.abs(np.hypot(v[:, 0], v[:, 1]) - vmax) < 1e-5 * vmax
     step_rows.append({"c": c, "separated pairs": int(apart.sum()),
