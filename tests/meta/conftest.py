@@ -29,13 +29,15 @@ NOTEBOOK_TIMEOUT_S = 300
 def smoke_notebook(tmp_path_factory: pytest.TempPathFactory) -> Callable[[Path], Path]:
     """``run(source)``: the folder holding ``source``'s executed page (``<stem>.ipynb``), its
     figures, records and recordings, executed in smoke mode on the first call of the run. The
-    kernels of this process share one fresh sweep cache."""
+    kernels of every worker share one fresh sweep cache, so the Fig. 4 page reads the Fig. 3
+    page's sweeps whichever worker ran it (the cache writes a temporary file, then renames)."""
     root = tmp_path_factory.getbasetemp()
     if os.environ.get("PYTEST_XDIST_WORKER"):
         root = root.parent  # the workers' common folder
     shared = root / "smoke-notebooks"
     shared.mkdir(exist_ok=True)
-    cache = tmp_path_factory.mktemp("carrl-cache")
+    cache = shared / "carrl-cache"
+    cache.mkdir(exist_ok=True)
 
     def run(source: Path) -> Path:
         folder = shared / source.stem

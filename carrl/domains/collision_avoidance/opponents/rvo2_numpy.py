@@ -34,7 +34,11 @@ RVO_EPSILON = 1e-5
 
 
 def to_dtype(x: np.ndarray | float, dtype: type) -> np.ndarray:
-    """``x`` as ``dtype`` (float64 -> float32 rounds to nearest, as RVO2's bindings do)."""
+    """``x`` as ``dtype`` (float64 -> float32 rounds to nearest, as RVO2's bindings do).
+
+    :param x: a number or array.
+    :param dtype: ``np.float32`` (RVO2's) or ``np.float64``.
+    """
     return np.asarray(x, dtype=np.float64).astype(dtype)
 
 
