@@ -35,17 +35,21 @@ import torch
 
 from carrl.certify.ball import Ball, check_p
 from carrl.certify.kernel import QBounds, bound_arrays
+from carrl.certify.margins import margin_lower_bounds
 from carrl.certify.network import PreparedNet, prepare, q_network
 from carrl.certify.rounding import gamma
 from carrl.certify.techniques import KERNELS, check_method
 from carrl.threats.sensor import DirectSensor, Sensor
 
-__all__ = ["DTYPES", "CARRLPolicy", "Decision", "certified_actions", "forward_margin",
-           "solution_certificate"]
+__all__ = ["CERTIFICATES", "DTYPES", "CARRLPolicy", "Decision", "certified_actions",
+           "forward_margin", "joint_certificate", "solution_certificate"]
 
 
 DTYPES = (torch.float32, torch.float64)
 """The arithmetic a policy decides in (``torch.float64`` by default)."""
+CERTIFICATES = ("independent", "joint")
+"""The solution certificates a policy can attach to its decisions (``solution_certificate``,
+``joint_certificate``)."""
 
 
 def certified_actions(actions: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
@@ -93,8 +97,9 @@ class Decision:
     margin included); ``margin`` ``(B,)`` that margin; ``near_tie`` ``(B,)`` whether the best
     and second-best lower bounds lie within four margins of each other, so that another
     machine's rounding could pick the other action (float64: expected never);
-    ``certificate`` ``(B,)`` the certified bound on the value the choice can give up
-    (``solution_certificate``).
+    ``certificate`` ``(B,)`` the certified bound on the value the choice can give up, of the
+    kind ``certificate_kind`` (``"independent"``: ``solution_certificate``, ``"joint"``:
+    ``joint_certificate``).
     """
 
     actions: np.ndarray
@@ -104,6 +109,7 @@ class Decision:
     margin: np.ndarray
     near_tie: np.ndarray
     certificate: np.ndarray
+    certificate_kind: str = "independent"
 
 
 def solution_certificate(lower: np.ndarray, upper: np.ndarray,
@@ -125,6 +131,30 @@ def solution_certificate(lower: np.ndarray, upper: np.ndarray,
     return np.where(certified, 0.0, np.maximum(gap, 0.0))
 
 
+def joint_certificate(lower: np.ndarray, upper: np.ndarray, actions: np.ndarray,
+                      margins: np.ndarray, certified: np.ndarray) -> np.ndarray:
+    """The solution certificate from one relaxation of each difference (ours; tighter).
+
+    ``Q(s, a*) - Q(s, a_c) = max_b [Q(s, b) - Q(s, a_c)]``, and each difference has two
+    certified upper bounds: ``U(b) - L(a_c)`` (the bounds taken apart) and ``-M_L(a_c, b)``
+    (``carrl.certify.margins``: the difference relaxed as one function, so that ``Q(b)`` and
+    ``Q(a_c)`` cannot take their worst cases at different states). The certificate is
+    ``max(0, max_{b != a_c} min(U(b) - L(a_c), -M_L(a_c, b)))``: each term is at most
+    ``U(b) - L(a_c) <= max U - max L``, so it is never above ``solution_certificate``; 0 where
+    the choice is certified.
+
+    :param lower: ``(B, A)`` certified lower bounds.
+    :param upper: ``(B, A)`` certified upper bounds.
+    :param actions: ``(B,)`` the chosen actions ``a_c = argmax lower``.
+    :param margins: ``(B, A)`` ``M_L``: lower bounds of ``Q(a_c) - Q(b)`` over the ball.
+    :param certified: ``(B,)`` whether the chosen action is certified.
+    """
+    rows = np.arange(len(actions))
+    gap = np.minimum(upper - lower[rows, actions][:, None], -margins)
+    gap[rows, actions] = 0.0  # b = a_c gives up nothing
+    return np.where(certified, 0.0, np.maximum(gap.max(axis=1), 0.0))
+
+
 class CARRLPolicy:
     """Certified-robust action selection on top of a trained DQN.
 
@@ -137,6 +167,9 @@ class CARRLPolicy:
     :param p: the ball's norm, 1, 2 or inf.
     :param method: one of ``carrl.certify.METHODS`` (default ``"fast-lin"``, the paper's).
     :param dtype: the decisions' arithmetic, ``torch.float64`` (default) or ``torch.float32``.
+    :param certificate: the solution certificate of each decision, ``"independent"`` (default;
+        free: ``max U - max L``) or ``"joint"`` (tighter: one more back-substitution per
+        decision, about the cost of the bounds; ``joint_certificate``).
     """
 
     def __init__(
@@ -148,8 +181,12 @@ class CARRLPolicy:
         p: float = math.inf,
         method: str = "fast-lin",
         dtype: torch.dtype = torch.float64,
+        certificate: str = "independent",
     ) -> None:
         self.net = q_network(model)
+        if certificate not in CERTIFICATES:
+            raise ValueError(f"certificate must be one of {CERTIFICATES}, got {certificate!r}")
+        self.certificate = certificate
         if dtype not in DTYPES:
             raise TypeError(f"dtype must be torch.float32 or torch.float64, got {dtype!r}")
         self.dtype = dtype
@@ -253,8 +290,16 @@ class CARRLPolicy:
             near_tie = np.zeros(n, dtype=bool)
         self.last_bounds = QBounds(torch.from_numpy(lower), torch.from_numpy(upper), margin)
         self.certified = certified
+        if self.certificate == "independent":
+            return Decision(actions, certified, lower, upper, margin, near_tie,
+                            solution_certificate(lower, upper, certified))
+        margins = np.zeros_like(lower)  # certified rows (the nominal ones among them) need none
+        todo = np.flatnonzero(~certified)
+        if len(todo):
+            ball = Ball.of_checked(s[todo], radius[todo], self.p)
+            margins[todo] = margin_lower_bounds(net, ball, actions[todo], self.method)[0]
         return Decision(actions, certified, lower, upper, margin, near_tie,
-                        solution_certificate(lower, upper, certified))
+                        joint_certificate(lower, upper, actions, margins, certified), "joint")
 
     def predict(
         self,
@@ -287,5 +332,6 @@ class CARRLPolicy:
     def __repr__(self) -> str:
         sensor = "" if self.sensor is None else f", sensor={self.sensor.name!r}"
         dtype = "" if self.dtype == torch.float64 else f", dtype={self.dtype}"
+        kind = "" if self.certificate == "independent" else f", certificate={self.certificate!r}"
         return (f"CARRLPolicy(eps={self.eps.tolist()}{sensor}, p={self.p:g}, "
-                f"method={self.method!r}{dtype})")
+                f"method={self.method!r}{dtype}{kind})")

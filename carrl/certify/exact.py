@@ -29,7 +29,7 @@ from carrl.certify.linear import layer_bounds
 from carrl.certify.network import PreparedNet, prepare
 from carrl.io import silenced_output
 
-__all__ = ["Extremes", "exact_extremes", "exact_q_bounds"]
+__all__ = ["Extremes", "exact_differences", "exact_extremes", "exact_q_bounds"]
 
 
 @dataclass(frozen=True)
@@ -86,6 +86,52 @@ def exact_extremes(net: Any, ball: Ball) -> Extremes:
     if divisor is not None:  # back in the observation's units
         argmin, argmax = argmin * divisor, argmax * divisor
     return Extremes(QBounds(torch.from_numpy(lower), torch.from_numpy(upper)), argmin, argmax)
+
+
+def exact_differences(net: Any, ball: Ball, chosen: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The exact ``max_{s in ball} Q(s, b) - Q(s, c)`` for every action ``b``, and its ``s``.
+
+    One MILP per ball and action ``b != c`` (the difference is one linear objective on the last
+    hidden layer, ``(W_b - W_c) a + b_b - b_c``); the entry ``b = c`` is 0. The row maximum is the
+    exact sub-optimality of choosing ``c`` over the ball, ``max_s [max_b Q(s, b) - Q(s, c)]``,
+    which every solution certificate must bound (``carrl.policy``). Returns ``(B, A)`` maxima
+    and ``(B, A, n)`` maximisers (the center where ``b = c``).
+
+    :param net: anything ``carrl.certify.prepare`` accepts (computed in float64).
+    :param ball: the input set, ``p`` 1 or inf.
+    :param chosen: ``(B,)`` the chosen action of each ball.
+    """
+    if not isinstance(ball, Ball):
+        raise TypeError(f"expected a carrl.certify.ball.Ball, got {type(ball).__name__}")
+    if ball.p == 2.0:
+        raise ValueError("exact bounds need p in {1, inf}: an L_2 ball is not a linear constraint")
+    prepared = prepare(net, dtype=torch.float64)
+    chosen = np.asarray(chosen)
+    if chosen.shape != (ball.batch,) or chosen.dtype.kind not in "iu" or (
+            ball.batch and not 0 <= chosen.min() <= chosen.max() < prepared.n_outputs):
+        raise ValueError(f"chosen must be ({ball.batch},) actions in [0, {prepared.n_outputs}), "
+                         f"got {chosen!r}")
+    hidden = _hidden_bounds(prepared, ball)
+    center, eps = ball.center, np.broadcast_to(ball.eps, ball.center.shape)
+    divisor = prepared.input_divisor
+    if divisor is not None:
+        center, eps = center / divisor, eps / divisor
+    n_actions = prepared.n_outputs
+    best = np.zeros((ball.batch, n_actions))
+    where = np.repeat(center[:, None, :], n_actions, axis=1).copy()
+    W, b = prepared.W[-1], prepared.b[-1]
+    with silenced_output():
+        for i in range(ball.batch):
+            program = _Program(prepared, center[i], eps[i], ball.p == 1.0,
+                               [(lo[i], hi[i]) for lo, hi in hidden])
+            c = int(chosen[i])
+            for action in range(n_actions):
+                if action != c:
+                    best[i, action], where[i, action] = program.solve_linear(
+                        W[action] - W[c], float(b[action] - b[c]), sense=-1.0)
+    if divisor is not None:
+        where = where * divisor
+    return best, where
 
 
 def _hidden_bounds(net: PreparedNet, ball: Ball) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -181,8 +227,15 @@ class _Program:
 
     def solve(self, action: int, sense: float) -> tuple[float, np.ndarray]:
         """``min`` (``sense = 1``) or ``max`` (``-1``) of ``Q(s, action)``, and its ``s``."""
+        value, s = self.solve_linear(self._w_out[action], float(self._b_out[action]), sense)
+        return value, s
+
+    def solve_linear(self, weights: np.ndarray, bias: float,
+                     sense: float) -> tuple[float, np.ndarray]:
+        """``min`` (``sense = 1``) or ``max`` (``-1``) of ``weights . a^(m-1) + bias``, and its
+        ``s`` (``a^(m-1)``: the last hidden layer; a Q-value, or a difference of two)."""
         cost = np.zeros(self._n_vars)
-        cost[self._last] = sense * self._w_out[action]
+        cost[self._last] = sense * weights
         result = milp(
             cost,
             integrality=self._integrality,
@@ -191,8 +244,8 @@ class _Program:
             options={"presolve": False, "mip_rel_gap": 1e-9},
         )
         if result.status != 0 or result.x is None:
-            raise RuntimeError(f"MILP for action {action} failed: {result.message}")
-        value = sense * float(result.fun) + float(self._b_out[action])
+            raise RuntimeError(f"MILP failed: {result.message}")
+        value = sense * float(result.fun) + bias
         if not math.isfinite(value):
-            raise RuntimeError(f"MILP for action {action} returned {value}")
+            raise RuntimeError(f"MILP returned {value}")
         return value, np.array(result.x[: self._n0])

@@ -50,8 +50,10 @@ class EpisodeRecord:
     """Per-step arrays of a recorded run: ``(T, N, ...)``, T = steps until the last episode ended.
 
     Step ``t`` of episode ``i`` is a real decision only where ``active[t, i]``; later entries of
-    an ended episode repeat its frozen state. ``info`` holds the recorded env info arrays (e.g.
-    ``positions`` (T + 1, N, 2, 2) for collision avoidance, the start included).
+    an ended episode repeat its frozen state. ``certificate`` ``(T, N)``: each decision's
+    solution certificate (``carrl.policy.Decision``, of the policy's kind). ``info`` holds the
+    recorded env info arrays (e.g. ``positions`` (T + 1, N, 2, 2) for collision avoidance, the
+    start included).
     """
 
     true_obs: np.ndarray
@@ -63,6 +65,7 @@ class EpisodeRecord:
     certified: np.ndarray
     rewards: np.ndarray
     active: np.ndarray
+    certificate: np.ndarray
     info: dict[str, np.ndarray] = field(default_factory=dict)
 
 
@@ -218,6 +221,7 @@ def _record_step(rec: dict[str, list[np.ndarray]], policy: CARRLPolicy, n: int,
         "q_upper": decision.upper,
         "actions": decision.actions,
         "certified": decision.certified,
+        "certificate": decision.certificate,
     }
     for key, value in step.items():
         value = np.asarray(value)

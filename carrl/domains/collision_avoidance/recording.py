@@ -20,7 +20,10 @@ metres, the ``step`` timeline counts decisions; rerun's 2-D view draws the y axi
   ``-30deg`` ... ``0deg`` (straight ahead) ... ``30deg``; positive turns counter-clockwise).
 - ``decision/heading_change_deg``: the chosen action as the heading change it stands for, in
   degrees (the view "chosen action" shows it); ``decision/action``: its index (0-10, as in the
-  model); ``decision/outcome`` (text log, last step).
+  model); ``decision/certificate``: the solution certificate, a certified bound on the value
+  (in Q units) the chosen action can give up against the best one anywhere in the eps-box (0:
+  the choice is certified; ``carrl.policy``), where one is given; ``decision/outcome`` (text
+  log, last step).
 """
 
 from __future__ import annotations
@@ -76,6 +79,8 @@ def _blueprint() -> rrb.Blueprint:
                 rrb.TimeSeriesView(origin="q_lower", name="certified lower bound Q_L(s_obs, a)"),
                 rrb.TimeSeriesView(origin="decision", contents="decision/heading_change_deg",
                                    name="chosen action: heading change (deg)"),
+                rrb.TimeSeriesView(origin="decision", contents="decision/certificate",
+                                   name="solution certificate (Q units)"),
             ),
             column_shares=[3, 2],
         ),
@@ -93,6 +98,7 @@ def record_episode(
     actions: np.ndarray,
     q_values: np.ndarray,
     q_lower: np.ndarray | None = None,
+    certificate: np.ndarray | None = None,
     eps: float | np.ndarray = 0.0,
     outcome: str | None = None,
     name: str | None = None,
@@ -112,6 +118,7 @@ def record_episode(
     :param actions: ``(T,)`` action indices.
     :param q_values: ``(T, A)`` nominal Q-values of the observation.
     :param q_lower: ``(T, A)`` the certified lower bounds (None for a nominal policy).
+    :param certificate: ``(T,)`` each decision's solution certificate, ``>= 0`` (None: none).
     :param eps: the robustness radius CARRL used: a scalar, the two position half-widths
         ``(p_par, p_orth)``, or the whole per-dimension vector (its ``OTHER_POSITION`` entries).
     :param outcome: a text logged at the end (None: none).
@@ -135,6 +142,10 @@ def record_episode(
         raise ValueError(f"actions must be < {n_actions} (the number of Q-value columns)")
     if q_lower is not None:
         q_lower = _as_array("q_lower", q_lower, (steps, n_actions))
+    if certificate is not None:
+        certificate = _as_array("certificate", certificate, (steps,))
+        if np.any(certificate < 0):
+            raise ValueError("certificate must be >= 0 (a bound on the value given up)")
     half = np.asarray(eps, dtype=float)
     if half.ndim == 0:
         half = np.full(2, float(half))
@@ -201,6 +212,9 @@ def record_episode(
                 f"q_lower/{series}", decisions, rr.Scalars.columns(scalars=q_lower[:, k])
             )
     rec.send_columns("decision/action", decisions, rr.Scalars.columns(scalars=actions_f))
+    if certificate is not None:
+        rec.send_columns("decision/certificate", decisions,
+                         rr.Scalars.columns(scalars=certificate))
     rec.send_columns("decision/heading_change_deg", decisions,
                      rr.Scalars.columns(scalars=np.degrees(ACTIONS[actions_f.astype(int)])))
     rec.set_time("step", sequence=steps)
@@ -228,7 +242,8 @@ def record_rollout(
     (a ``Trajectories``).
 
     ``eps`` is the robustness radius the rolled-out policy used (for the box); ``bounds=False``
-    omits the lower bounds (for a nominal DQN, whose "bounds" are its Q-values).
+    omits the lower bounds and the solution certificates (for a nominal DQN, whose "bounds"
+    are its Q-values).
 
     :param path: the ``.rrd`` file to write.
     :param trajectories: the ``Trajectories`` of ``rollout``.
@@ -248,6 +263,7 @@ def record_rollout(
         actions=trajectories.actions[:steps, i],
         q_values=trajectories.q_values[:steps, i],
         q_lower=trajectories.q_lower[:steps, i] if bounds else None,
+        certificate=trajectories.certificate[:steps, i] if bounds else None,
         eps=eps,
         outcome=f"{episode.outcome} after {steps} steps against {episode.opponent}",
         name=name,

@@ -38,6 +38,8 @@ class Trajectories:
     - ``q_values`` (T, N, A): nominal Q-values of the observed obs; ``q_lower``, ``q_upper``
       (T, N, A): the policy's certified bounds (equal to ``q_values`` at eps = 0).
     - ``actions`` (T, N) int, ``certified`` (T, N) bool, ``rewards`` (T, N), ``active`` (T, N).
+    - ``certificate`` (T, N): each decision's solution certificate, a certified bound on the value
+      the choice can give up (``carrl.policy.Decision``; 0 where certified).
     - ``cases`` (N, 2, 6), ``opponents`` (N names); final ``reached_goal``, ``collided``,
       ``timed_out`` (N,) bool and ``steps`` (N,) int.
     """
@@ -59,6 +61,7 @@ class Trajectories:
     collided: np.ndarray
     timed_out: np.ndarray
     steps: np.ndarray
+    certificate: np.ndarray
 
     @property
     def outcomes(self) -> list[str]:
@@ -154,4 +157,5 @@ def rollout(
         collided=result.collided,
         timed_out=result.timed_out,
         steps=result.steps,
+        certificate=rec.certificate,
     )

@@ -43,6 +43,7 @@ def _episode(seed: int = 0) -> dict:
         "actions": rng.integers(0, N_ACTIONS, size=T),
         "q_values": q_values,
         "q_lower": q_values - rng.uniform(0.0, 1.0, size=(T, N_ACTIONS)),
+        "certificate": rng.uniform(0.0, 0.5, size=T) * (rng.uniform(size=T) > 0.3),
         "eps": np.array([0, 0, 0, 0, 0.1, 0.2, 0, 0, 0, 0, 0], dtype=float),
     }
 
@@ -73,6 +74,7 @@ def test_recording_holds_the_episode(tmp_path: Path) -> None:
         "/world/goals", "/world/agent", "/world/other", "/world/other_observed",
         "/world/eps_box", "/world/agent_path", "/world/other_path",
         "/decision/action", "/decision/heading_change_deg", "/decision/outcome",
+        "/decision/certificate",
     } | {f"/q/{name}" for name in ACTION_SERIES} | {f"/q_lower/{name}" for name in ACTION_SERIES}
     assert expected <= set(data)
 
@@ -110,6 +112,8 @@ def test_recording_holds_the_episode(tmp_path: Path) -> None:
         np.testing.assert_allclose(q_lower, episode["q_lower"][:, k])
     actions = np.concatenate(data["/decision/action"]["Scalars:scalars"])
     np.testing.assert_array_equal(actions, episode["actions"])
+    certificate = np.concatenate(data["/decision/certificate"]["Scalars:scalars"])
+    np.testing.assert_array_equal(certificate, episode["certificate"])
     headings = np.concatenate(data["/decision/heading_change_deg"]["Scalars:scalars"])
     np.testing.assert_allclose(headings, np.degrees(ACTIONS[episode["actions"]]))
     assert {round(h) for h in headings} <= {int(name[:-3]) for name in ACTION_SERIES}
@@ -118,10 +122,11 @@ def test_recording_holds_the_episode(tmp_path: Path) -> None:
 
 def test_nominal_episode_has_no_bounds_and_no_box(tmp_path: Path) -> None:
     episode = _episode(1)
-    episode.update(q_lower=None, eps=0.0)
+    episode.update(q_lower=None, certificate=None, eps=0.0)
     data = _columns(record_episode(tmp_path / "nominal.rrd", **episode))
     assert "/q/-30deg" in data
     assert not any(name.startswith("/q_lower") for name in data)
+    assert "/decision/certificate" not in data
     assert "/world/eps_box" not in data
 
 
@@ -157,6 +162,8 @@ def test_series_are_named_by_heading_change() -> None:
         ({"actions": np.full(T, 1.5)}, "non-negative integers"),
         ({"q_lower": np.zeros((T, 3))}, "q_lower must have shape"),
         ({"q_values": np.zeros((T, 3))}, "q_values must have shape"),
+        ({"certificate": np.zeros(T - 1)}, "certificate must have shape"),
+        ({"certificate": np.full(T, -0.1)}, "certificate must be >= 0"),
         ({"eps": -0.1}, "eps must be >= 0"),
         ({"eps": np.zeros(3)}, "eps must be a scalar"),
         ({"q_values": np.full((T, N_ACTIONS), np.inf)}, "q_values contains NaN or inf"),
@@ -195,6 +202,10 @@ def test_records_a_real_rollout(tmp_path: Path) -> None:
         rtol=1e-6,
     )
     assert len(data["/world/eps_box"]["LineStrips2D:strips"]) == steps
+    np.testing.assert_array_equal(  # the decisions' own certificates, as the rollout kept them
+        np.concatenate(data["/decision/certificate"]["Scalars:scalars"]),
+        traj.certificate[:steps, 1])
+    assert (traj.certificate[:steps, 1] > 0).any()
     (outcome,) = data["/decision/outcome"]["TextLog:text"]
     assert outcome[0].endswith(f"after {steps} steps against noncoop")
     with pytest.raises(ValueError, match="out of range"):

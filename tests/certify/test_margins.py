@@ -1,0 +1,152 @@
+"""The difference bounds (carrl.certify.margins) and the solution certificates built on them.
+
+Sound: below every sampled and PGD-found difference ``Q(c) - Q(b)`` in the ball, and below the
+exact MILP minimum; the joint certificate is at least the exact sub-optimality over the ball and
+at most the independent one; Fast-Lin's and IBP's difference bound is never looser than the
+bounds taken apart (the proof in the module docstring).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from bound_checks import _project, make_problem, sample_ball  # tests/bound_checks.py
+from nets import random_net as small_net  # tests/nets.py
+from precision import MILP_FEASIBILITY  # tests/precision.py
+
+from carrl.certify import Ball, prepare, q_bounds
+from carrl.certify.exact import exact_differences
+from carrl.certify.margins import MARGIN_METHODS, margin_lower_bounds
+from carrl.domains.collision_avoidance import SENSED_POSITION
+from carrl.policy import CARRLPolicy, certified_actions, joint_certificate, solution_certificate
+
+
+def _bounds(net, obs, eps, method):
+    qb = q_bounds(net, obs, eps, method=method)
+    lower, upper = qb.lower.double().numpy(), qb.upper.double().numpy()
+    return lower, upper, lower.argmax(axis=1)
+
+
+def _pgd_differences(net, obs, eps, chosen, steps=30, restarts=2, seed=0):
+    """The largest ``Q(b) - Q(c)`` projected gradient ascent finds in each L_inf ball: (B, A)."""
+    gen = torch.Generator().manual_seed(seed)
+    x0, scale = torch.as_tensor(obs), torch.as_tensor(eps)
+    batch, n_actions = len(obs), net(x0[:1]).shape[1]
+    y = (torch.rand(restarts, batch, n_actions, obs.shape[1], generator=gen,
+                    dtype=x0.dtype) * 2 - 1).requires_grad_(True)
+    c = torch.as_tensor(chosen)
+    best = torch.full((batch, n_actions), -math.inf, dtype=x0.dtype)
+    for step in range(steps + 1):
+        q = net(x0[None, :, None, :] + y * scale[None, :, None, :])  # (R, B, A(copy), A)
+        diff = q.diagonal(dim1=-2, dim2=-1) - torch.gather(
+            q, -1, c[None, :, None, None].expand(restarts, batch, n_actions, 1))[..., 0]
+        best = torch.maximum(best, diff.detach().max(0).values)
+        if step == steps:
+            break
+        (grad,) = torch.autograd.grad(diff.sum(), y)
+        with torch.no_grad():
+            y = _project(y + (0.5 * (1 - step / steps) + 0.02) * grad.sign(), math.inf)
+        y.requires_grad_(True)
+    return best.numpy()
+
+
+@pytest.mark.parametrize("method", MARGIN_METHODS)
+@pytest.mark.parametrize("sizes", [[5, 12, 4], [4, 10, 10, 5], [3, 6]])
+def test_difference_bounds_are_sound_and_fast_lin_ibp_never_looser(method, sizes) -> None:
+    net, obs, eps = make_problem(7 + len(sizes), sizes, 6, "batched", 1.0)
+    lower, upper, chosen = _bounds(net, obs, eps, method)
+    margins, margin = margin_lower_bounds(net, Ball(obs, eps), chosen, method)
+    rows = np.arange(len(chosen))
+    assert np.all(np.abs(margins[rows, chosen]) <= 2 * margin)  # Q(c) - Q(c) = 0 (+ margin)
+    worst = _pgd_differences(net, obs, eps, chosen)
+    for i in range(len(obs)):
+        points = sample_ball(obs[i], eps[i], math.inf, 300, i)
+        with torch.no_grad():
+            q = net(torch.as_tensor(points)).numpy()
+        worst[i] = np.maximum(worst[i], (q - q[:, [chosen[i]]]).max(axis=0))
+    assert np.all(margins <= -worst + 1e-9)  # M_L(c, b) <= Q(c) - Q(b) everywhere found
+    apart = lower[rows, chosen][:, None] - upper
+    if method != "crown":  # parallel lines (Fast-Lin) and boxes (IBP): the proof holds
+        assert np.all(margins >= apart - 2 * margin[:, None])
+    if len(sizes) > 2:
+        assert (margins > apart + 1e-6).any()  # and it is tighter somewhere
+    certified = certified_actions(chosen, lower, upper)
+    joint = joint_certificate(lower, upper, chosen, margins, certified)
+    independent = solution_certificate(lower, upper, certified)
+    assert np.all(joint <= independent) and np.all(joint >= worst.max(axis=1) - 1e-9)
+
+
+def test_joint_certificate_bounds_the_exact_suboptimality() -> None:
+    """independent >= joint >= exact (MILP) >= sampled, on a small net and five balls."""
+    net, obs, eps = make_problem(3, [4, 8, 8, 4], 5, "batched", 0.8)
+    ball = Ball(obs, eps)
+    exact, where = exact_differences(net, ball, np.zeros(5, dtype=int))
+    assert np.all(exact[:, 0] == 0)
+    assert np.all(np.abs(where - obs[:, None]) <= eps[:, None] + MILP_FEASIBILITY)
+    with torch.no_grad():  # the maximisers are in the ball and attain the maxima
+        q = net(torch.as_tensor(where)).numpy()
+    attained = q - q[..., :1]
+    assert np.allclose(np.diagonal(attained, axis1=1, axis2=2)[:, 1:], exact[:, 1:],
+                       atol=MILP_FEASIBILITY)
+    for method in ("fast-lin", "crown"):
+        lower, upper, chosen = _bounds(net, obs, eps, method)
+        exact, _ = exact_differences(net, ball, chosen)
+        margins, _ = margin_lower_bounds(net, ball, chosen, method)
+        certified = certified_actions(chosen, lower, upper)
+        joint = joint_certificate(lower, upper, chosen, margins, certified)
+        sampled = _pgd_differences(net, obs, eps, chosen).max(axis=1)
+        suboptimality = exact.max(axis=1)
+        assert np.all(margins <= -exact + MILP_FEASIBILITY)  # per action b
+        assert np.all(solution_certificate(lower, upper, certified) >= joint)
+        assert np.all(joint >= suboptimality - MILP_FEASIBILITY)
+        assert np.all(suboptimality >= sampled - MILP_FEASIBILITY)
+
+
+def test_exact_differences_refuse_bad_input() -> None:
+    net = small_net(0, n=3, hidden=4, actions=2)
+    ball = Ball(np.zeros((2, 3)), 0.1)
+    with pytest.raises(ValueError, match="chosen"):
+        exact_differences(net, ball, np.array([0, 2]))
+    with pytest.raises(ValueError, match="L_2"):
+        exact_differences(net, Ball(np.zeros((2, 3)), 0.1, 2), np.array([0, 1]))
+    with pytest.raises(ValueError, match="chosen"):
+        margin_lower_bounds(net, ball, np.array([0.0, 1.0]))
+    with pytest.raises(ValueError, match="unknown method"):
+        margin_lower_bounds(net, ball, np.array([0, 1]), "lp")
+
+
+@pytest.mark.parametrize("method", ["fast-lin", "crown", "ibp"])
+def test_the_policy_attaches_the_joint_certificate(method) -> None:
+    """Sampled sub-optimality <= joint <= independent; 0 at eps = 0 (unique argmax)."""
+    net = small_net(4, n=11, hidden=16, actions=11)
+    obs = np.random.default_rng(1).normal(size=(12, 11))
+    nominal = CARRLPolicy(net, 0.0, sensor=SENSED_POSITION, certificate="joint").decide(obs)
+    assert nominal.certificate_kind == "joint" and np.all(nominal.certificate == 0)
+    joint = CARRLPolicy(net, 0.4, sensor=SENSED_POSITION, method=method,
+                        certificate="joint")
+    independent = CARRLPolicy(net, 0.4, sensor=SENSED_POSITION, method=method)
+    d, i = joint.decide(obs), independent.decide(obs)
+    assert i.certificate_kind == "independent"
+    np.testing.assert_array_equal(d.actions, i.actions)
+    assert np.all(d.certificate <= i.certificate) and (d.certificate < i.certificate).any()
+    radius = joint.radius(obs)
+    rng = np.random.default_rng(0)
+    for _ in range(100):
+        q = joint.q_values(obs + radius * rng.uniform(-1, 1, size=obs.shape))
+        assert np.all(q.max(axis=1) - q[np.arange(12), d.actions] <= d.certificate)
+    with pytest.raises(ValueError, match="certificate must be one of"):
+        CARRLPolicy(net, 0.1, certificate="exact")
+
+
+def test_float32_margins_carry_their_rounding() -> None:
+    net = small_net(2, n=6, hidden=16, actions=5)
+    obs = np.random.default_rng(2).normal(size=(4, 6))
+    ball = Ball(obs, 0.2)
+    lo32, m32 = margin_lower_bounds(prepare(net, torch.float32), ball, np.zeros(4, int))
+    lo64, m64 = margin_lower_bounds(prepare(net, torch.float64), ball, np.zeros(4, int))
+    assert np.all(m32 > 1e6 * m64) and np.all(m64 > 0)
+    # each is within twice its margin below the exact-arithmetic relaxation
+    assert np.all(lo32 - lo64 <= 2 * m64[:, None]) and np.all(lo64 - lo32 <= 2 * m32[:, None])
