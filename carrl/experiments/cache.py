@@ -74,6 +74,8 @@ def cache_key(config: SweepConfig, net: torch.nn.Module) -> dict[str, Any]:
     fields["p"] = "inf" if config.p == math.inf else config.p
     if fields["magnitude_scale"] is None:  # keys of sweeps without it stay what they were
         del fields["magnitude_scale"]
+    if fields["certificate"] == "independent":  # likewise
+        del fields["certificate"]
     return {
         "format": SWEEP_FORMAT,
         "config": json.loads(json.dumps(fields, default=list)),

@@ -46,7 +46,7 @@ from carrl.io import (
     ensure_writable,
 )
 from carrl.models import SHIPPED, load_model
-from carrl.policy import CARRLPolicy
+from carrl.policy import CERTIFICATES, CARRLPolicy
 from carrl.threats.perturbations import PERTURBATIONS, make_perturbation
 
 __all__ = [
@@ -67,8 +67,9 @@ COLUMNS = (
 four rounding margins of each other: the decisions another machine could take the other way
 (``carrl.policy.Decision``). Comparisons with shipped rows use it (``carrl.experiments.compare``).
 ``certificate_mean`` and ``certificate_max`` summarise the decisions' solution certificates,
-certified bounds on the value each choice gives up (``carrl.policy.solution_certificate``,
-ours)."""
+certified bounds on the value each choice gives up (ours), of the config's ``certificate`` kind:
+``"independent"`` (``carrl.policy.solution_certificate``, free) or ``"joint"``
+(``carrl.policy.joint_certificate``, tighter, at one more back-substitution per decision)."""
 SWEEP_FORMAT = 4  # bump when the meaning of cached rows changes
 
 
@@ -148,6 +149,8 @@ class SweepConfig:
     - ``env``: the domain's options (collision avoidance: ``cases`` "paper"/"generated",
       ``opponent``, ``time_ratio``, ``orca_time_horizon``); missing ones take the defaults.
     - ``pgd_steps``, ``pgd_step_size``: PGD's iterations and step (default ``2.5 eps / steps``).
+    - ``certificate``: the solution certificate the rows summarise, ``"independent"`` (default)
+      or ``"joint"`` (``carrl.policy.CERTIFICATES``); it changes no action.
 
     Lists are stored as tuples; invalid values raise ``ValueError``/``TypeError`` here.
     """
@@ -166,6 +169,7 @@ class SweepConfig:
     pgd_steps: int = 10
     pgd_step_size: float | None = None
     magnitude_scale: Sequence[float] | None = None
+    certificate: str = "independent"
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -185,6 +189,9 @@ class SweepConfig:
         sensor = domain.sensor(self.sensor)
         set_(self, "sensor", sensor.name)
         check_method(self.method)
+        if self.certificate not in CERTIFICATES:
+            raise ValueError(f"certificate must be one of {CERTIFICATES}, got "
+                             f"{self.certificate!r}")
         set_(self, "p", check_p(self.p))
         for name in ("eps_scale", "magnitude_scale"):
             if getattr(self, name) is not None:
@@ -289,7 +296,8 @@ def _run_block(config: SweepConfig, kind: str, magnitude: float, seed: int) -> p
     seeds = np.full(len(episodes), seed)
     eps = np.repeat(np.asarray(config.eps, dtype=np.float64), n_ep)
     scale = np.ones(sensor.k) if config.eps_scale is None else np.asarray(config.eps_scale)
-    policy = CARRLPolicy(net, 0.0, sensor=sensor, p=config.p, method=config.method)
+    policy = CARRLPolicy(net, 0.0, sensor=sensor, p=config.p, method=config.method,
+                         certificate=config.certificate)
     size = magnitude if config.magnitude_scale is None else \
         magnitude * np.asarray(config.magnitude_scale)  # per error component
     perturbation = make_perturbation(kind, size, sensor, net=net, seed=0,

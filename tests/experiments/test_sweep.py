@@ -23,7 +23,7 @@ from carrl.domains.collision_avoidance import (
 )
 from carrl.experiments.sweep import SweepConfig, sweep
 from carrl.models import load_model
-from carrl.policy import CARRLPolicy
+from carrl.policy import CARRLPolicy, solution_certificate
 from carrl.threats.perturbations import make_perturbation
 from carrl.threats.wrappers import PerturbedObservation
 
@@ -57,8 +57,28 @@ def test_sweep_columns_reproducible_and_common_random_numbers(tmp_path) -> None:
     assert (df[df.eps == 1.0].certified_rate < 1).any()
 
 
+def test_joint_certificates_change_no_action_and_only_tighten(tmp_path) -> None:
+    """The joint certificate's sweep: the same episodes, certificates at most the independent
+    ones (strictly below somewhere), and its own cache entry (the default's key unchanged)."""
+    net = ca_net()
+    independent = sweep(config(net), cache=False, progress=False)
+    joint = sweep(config(net, certificate="joint"), cache=False, progress=False)
+    outcomes = ["reward", "steps", "collided", "reached_goal", "certified_rate", "near_ties"]
+    pd.testing.assert_frame_equal(joint[outcomes], independent[outcomes])
+    for column in ("certificate_mean", "certificate_max"):
+        assert (joint[column] <= independent[column]).all()
+        assert (joint[column] < independent[column] - 1e-6).any()
+    key = ev.cache_key(config(net), net)
+    assert "certificate" not in key["config"]
+    assert ev.cache_key(config(net, certificate="joint"), net)["config"]["certificate"] == "joint"
+
+
 def _replay(net, cfg: SweepConfig, row: pd.Series) -> tuple[float, int, bool, bool]:
-    """One sweep row, replayed with the single gymnasium env, the wrapper and the policy."""
+    """One sweep row, replayed with the single gymnasium env, the wrapper and the policy.
+
+    The certificates' mean and max are compared here (the policy's bounds of each step, through
+    ``solution_certificate`` or the joint one), within ``row_tolerances``.
+    """
     opts = cfg.options
     case = paper_cases(int(row.seed), int(row.episode) + 1)[int(row.episode)]
     kind, magnitude = row.perturbation, float(row.magnitude)
@@ -67,27 +87,42 @@ def _replay(net, cfg: SweepConfig, row: pd.Series) -> tuple[float, int, bool, bo
     env = PerturbedObservation(
         gymnasium.make(CA, opponent=row.opponent, time_ratio=opts["time_ratio"],
                        orca_time_horizon=opts["orca_time_horizon"]), pert)
-    policy = CARRLPolicy(net, float(row.eps), sensor=SENSED_POSITION, method=cfg.method)
+    policy = CARRLPolicy(net, float(row.eps), sensor=SENSED_POSITION, method=cfg.method,
+                         certificate=cfg.certificate)
     obs, _ = env.reset(options={"agents": case, "episode_key": (int(row.seed),
                                                                 int(row.episode))})
     total, steps, done, info = 0.0, 0, False, {}
+    certificates = []
     while not done:
         action, _ = policy.predict(obs)
+        bounds = policy.last_bounds
+        if cfg.certificate == "independent":
+            certificates.append(float(solution_certificate(
+                bounds.lower.numpy(), bounds.upper.numpy(), policy.certified[None])[0]))
+        else:  # the joint one needs the difference bounds: decide the step once more
+            certificates.append(float(policy.decide(obs[None]).certificate[0]))
         obs, reward, terminated, truncated, info = env.step(action)
         total += reward
         steps += 1
         done = terminated or truncated
+    tolerance = ev.row_tolerances("collision-avoidance", steps)
+    for column, value in (("certificate_mean", np.mean(certificates)),
+                          ("certificate_max", np.max(certificates))):
+        assert tolerance[column].allows(getattr(row, column), value), (column, row)
     return total, steps, info["collided"], info["reached_goal"]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind, magnitude", [("uniform", 0.4), ("fgst", 0.3), ("pgd", 0.3)])
-def test_sweep_rows_replay_with_the_single_env(kind: str, magnitude: float) -> None:
+@pytest.mark.parametrize("kind, magnitude, certificate", [
+    ("uniform", 0.4, "joint"), ("fgst", 0.3, "independent"), ("pgd", 0.3, "independent")])
+def test_sweep_rows_replay_with_the_single_env(kind: str, magnitude: float,
+                                               certificate: str) -> None:
     """Every row (eps > 0 included) equals the gymnasium env + PerturbedObservation +
-    CARRLPolicy with the same perturbation, on the paper's cases and the opponent cycle."""
+    CARRLPolicy with the same perturbation, on the paper's cases and the opponent cycle; the
+    certificate columns (either kind) are recomputed from the replay's own decisions."""
     net = load_model("collision-avoidance")
     cfg = SweepConfig(net, eps=(0.0, 0.15), perturbations={kind: [magnitude]}, seeds=(2,),
-                      episodes=8, pgd_steps=3)
+                      episodes=8, pgd_steps=3, certificate=certificate)
     df = sweep(cfg, cache=False, progress=False)
     assert df.opponent.tolist() == [MIXED_CYCLE[e % 4] for e in df.episode]
     for row in df.itertuples():
@@ -192,6 +227,7 @@ def test_cartpole_sweep_matches_gymnasium(tiny_cartpole) -> None:
         {"magnitude_scale": (1.0, 1.0, 1.0)},
         {"magnitude_scale": (1.0, -1.0)},
         {"p": 3},
+        {"certificate": "exact"},
     ],
 )
 def test_bad_config_raises_value_error(kwargs) -> None:
