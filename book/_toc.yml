@@ -12,6 +12,7 @@ parts:
   - caption: Beyond the paper (ours)
     chapters:
       - file: _generated/09_highway
+      - file: _generated/11_solution_certificate
   - caption: Using the artefact
     chapters:
       - file: reproducing

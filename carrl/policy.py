@@ -158,7 +158,8 @@ def joint_certificate(lower: np.ndarray, upper: np.ndarray, actions: np.ndarray,
 class CARRLPolicy:
     """Certified-robust action selection on top of a trained DQN.
 
-    After ``predict``, ``self.certified`` and ``self.last_bounds`` describe the last call.
+    After ``predict``, ``self.certified``, ``self.last_bounds`` and ``self.last_certificate`` (the
+    solution certificate of each decision, ``Decision.certificate``) describe the last call.
 
     :param model: an ``nn.Sequential``, SB3 ``DQN`` or ``QNetwork`` (``carrl.certify.network``).
     :param eps: with a ``sensor``, the sensor error radius (scalar or one value per error
@@ -211,6 +212,7 @@ class CARRLPolicy:
         self.eps = np.asarray(eps, dtype=np.float64)
         self.certified: np.ndarray | None = None
         self.last_bounds: QBounds | None = None
+        self.last_certificate: np.ndarray | None = None
 
     def radius(self, obs: np.ndarray, eps: Any = None) -> np.ndarray:
         """The ball's per-dimension radius ``(B, n)`` around each observation ``obs`` (B, n).
@@ -291,15 +293,17 @@ class CARRLPolicy:
         self.last_bounds = QBounds(torch.from_numpy(lower), torch.from_numpy(upper), margin)
         self.certified = certified
         if self.certificate == "independent":
-            return Decision(actions, certified, lower, upper, margin, near_tie,
-                            solution_certificate(lower, upper, certified))
-        margins = np.zeros_like(lower)  # certified rows (the nominal ones among them) need none
-        todo = np.flatnonzero(~certified)
-        if len(todo):
-            ball = Ball.of_checked(s[todo], radius[todo], self.p)
-            margins[todo] = margin_lower_bounds(net, ball, actions[todo], self.method)[0]
-        return Decision(actions, certified, lower, upper, margin, near_tie,
-                        joint_certificate(lower, upper, actions, margins, certified), "joint")
+            certificate = solution_certificate(lower, upper, certified)
+        else:
+            margins = np.zeros_like(lower)  # certified rows (the nominal ones among them): none
+            todo = np.flatnonzero(~certified)
+            if len(todo):
+                ball = Ball.of_checked(s[todo], radius[todo], self.p)
+                margins[todo] = margin_lower_bounds(net, ball, actions[todo], self.method)[0]
+            certificate = joint_certificate(lower, upper, actions, margins, certified)
+        self.last_certificate = certificate
+        return Decision(actions, certified, lower, upper, margin, near_tie, certificate,
+                        self.certificate)
 
     def predict(
         self,

@@ -15,7 +15,9 @@ Modules: ``ball`` (the input set and its concretisation), ``network`` (networks 
 snapshotted once), ``lowering`` (conv layers as dense matrices, the layer rules), ``sb3`` (SB3's
 ``QNetwork`` as one ``Sequential``), ``kernel`` (what every technique shares, rounding
 included), ``linear`` (Fast-Lin and CROWN, one back-substitution over a ``Relaxation``), ``ibp``,
-``exact``, ``rounding`` (the floating-point facts every margin and tolerance derives from).
+``exact``, ``margins`` (bounds of Q-value differences, the specification folded into the last
+layer: the joint solution certificate), ``rounding`` (the floating-point facts every margin and
+tolerance derives from).
 """
 
 from __future__ import annotations

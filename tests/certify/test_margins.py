@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from bound_checks import _project, make_problem, sample_ball  # tests/bound_checks.py
+from bound_checks import make_problem, sample_ball  # tests/bound_checks.py
 from nets import random_net as small_net  # tests/nets.py
 from precision import MILP_FEASIBILITY  # tests/precision.py
 
@@ -22,35 +22,13 @@ from carrl.certify.exact import exact_differences
 from carrl.certify.margins import MARGIN_METHODS, margin_lower_bounds
 from carrl.domains.collision_avoidance import SENSED_POSITION
 from carrl.policy import CARRLPolicy, certified_actions, joint_certificate, solution_certificate
+from carrl.threats.suboptimality import worst_differences
 
 
 def _bounds(net, obs, eps, method):
     qb = q_bounds(net, obs, eps, method=method)
     lower, upper = qb.lower.double().numpy(), qb.upper.double().numpy()
     return lower, upper, lower.argmax(axis=1)
-
-
-def _pgd_differences(net, obs, eps, chosen, steps=30, restarts=2, seed=0):
-    """The largest ``Q(b) - Q(c)`` projected gradient ascent finds in each L_inf ball: (B, A)."""
-    gen = torch.Generator().manual_seed(seed)
-    x0, scale = torch.as_tensor(obs), torch.as_tensor(eps)
-    batch, n_actions = len(obs), net(x0[:1]).shape[1]
-    y = (torch.rand(restarts, batch, n_actions, obs.shape[1], generator=gen,
-                    dtype=x0.dtype) * 2 - 1).requires_grad_(True)
-    c = torch.as_tensor(chosen)
-    best = torch.full((batch, n_actions), -math.inf, dtype=x0.dtype)
-    for step in range(steps + 1):
-        q = net(x0[None, :, None, :] + y * scale[None, :, None, :])  # (R, B, A(copy), A)
-        diff = q.diagonal(dim1=-2, dim2=-1) - torch.gather(
-            q, -1, c[None, :, None, None].expand(restarts, batch, n_actions, 1))[..., 0]
-        best = torch.maximum(best, diff.detach().max(0).values)
-        if step == steps:
-            break
-        (grad,) = torch.autograd.grad(diff.sum(), y)
-        with torch.no_grad():
-            y = _project(y + (0.5 * (1 - step / steps) + 0.02) * grad.sign(), math.inf)
-        y.requires_grad_(True)
-    return best.numpy()
 
 
 @pytest.mark.parametrize("method", MARGIN_METHODS)
@@ -61,7 +39,7 @@ def test_difference_bounds_are_sound_and_fast_lin_ibp_never_looser(method, sizes
     margins, margin = margin_lower_bounds(net, Ball(obs, eps), chosen, method)
     rows = np.arange(len(chosen))
     assert np.all(np.abs(margins[rows, chosen]) <= 2 * margin)  # Q(c) - Q(c) = 0 (+ margin)
-    worst = _pgd_differences(net, obs, eps, chosen)
+    worst = worst_differences(net, Ball(obs, eps), chosen, samples=0)
     for i in range(len(obs)):
         points = sample_ball(obs[i], eps[i], math.inf, 300, i)
         with torch.no_grad():
@@ -97,12 +75,28 @@ def test_joint_certificate_bounds_the_exact_suboptimality() -> None:
         margins, _ = margin_lower_bounds(net, ball, chosen, method)
         certified = certified_actions(chosen, lower, upper)
         joint = joint_certificate(lower, upper, chosen, margins, certified)
-        sampled = _pgd_differences(net, obs, eps, chosen).max(axis=1)
+        sampled = worst_differences(net, ball, chosen).max(axis=1)
         suboptimality = exact.max(axis=1)
         assert np.all(margins <= -exact + MILP_FEASIBILITY)  # per action b
         assert np.all(solution_certificate(lower, upper, certified) >= joint)
         assert np.all(joint >= suboptimality - MILP_FEASIBILITY)
         assert np.all(suboptimality >= sampled - MILP_FEASIBILITY)
+
+
+def test_the_attack_finds_what_the_milp_finds() -> None:
+    """PGD on each difference reaches the exact maximum on a small net (the attack is not a
+    stub), and never exceeds it; bad input is refused."""
+    net, obs, eps = make_problem(5, [3, 6, 3], 4, "batched", 0.5)
+    ball = Ball(obs, eps)
+    chosen = np.array([0, 1, 2, 0])
+    exact, _ = exact_differences(net, ball, chosen)
+    found = worst_differences(net, ball, chosen, steps=40, restarts=4)
+    assert np.all(found <= exact + MILP_FEASIBILITY)
+    assert np.median(exact - found) < 1e-3
+    with pytest.raises(ValueError, match="p = inf"):
+        worst_differences(net, Ball(obs, eps, 2), chosen)
+    with pytest.raises(ValueError, match="chosen"):
+        worst_differences(net, ball, np.array([0, 1, 3, 0]))
 
 
 def test_exact_differences_refuse_bad_input() -> None:
@@ -130,6 +124,8 @@ def test_the_policy_attaches_the_joint_certificate(method) -> None:
     independent = CARRLPolicy(net, 0.4, sensor=SENSED_POSITION, method=method)
     d, i = joint.decide(obs), independent.decide(obs)
     assert i.certificate_kind == "independent"
+    joint.predict(obs[0])  # SB3's predict keeps the certificate beside the bounds
+    assert joint.last_certificate.shape == (1,) and joint.last_certificate[0] == d.certificate[0]
     np.testing.assert_array_equal(d.actions, i.actions)
     assert np.all(d.certificate <= i.certificate) and (d.certificate < i.certificate).any()
     radius = joint.radius(obs)

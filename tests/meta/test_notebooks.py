@@ -320,6 +320,42 @@ def check_09(numbers: dict, claims: list[dict], out: Path) -> None:
     assert (out / "recordings" / numbers["recording"]).stat().st_size > 1000
 
 
+def check_11(numbers: dict, claims: list[dict], out: Path) -> None:
+    """The certificate page: its distribution is the Fig. 3 smoke grid's; every decision's joint
+    certificate is at most its independent one; independent >= joint >= exact >= attack."""
+    g = grid("smoke")
+    per_point = len(g.seeds) * g.episodes
+    assert numbers["mode"] == "smoke" and numbers["episodes_per_point"] == per_point
+    distribution = numbers["distribution"]
+    fast_lin = [row for row in distribution if row["method"] == "fast-lin"]
+    crown = [row for row in distribution if row["method"] == "crown"]
+    assert len(fast_lin) == len(g.eps) * (1 + len(g.fgst) + len(g.uniform))
+    assert len(crown) == len(g.eps) * (1 + len(g.named_fgst) + len(g.named_uniform))
+    for row in distribution:
+        assert row["n"] == per_point and 0 <= row["collided"] <= 1
+        assert 0 <= row["p10_mean"] <= row["median_mean"] <= row["p90_mean"] <= row["max_max"]
+        if row["eps"] == 0:  # the nominal DQN: every decision certified (no near ties here)
+            assert row["max_max"] == 0
+    assert any(row["median_mean"] > 0 for row in distribution if row["eps"] > 0)
+    assert {row["method"] for row in numbers["relation"]} == {"Fast-Lin (paper)", "CROWN (ours)"}
+    for row in numbers["relation"]:
+        assert row["auc_collision"] is None or 0 <= row["auc_collision"] <= 1
+    for row in numbers["tightness"]:
+        assert 0 <= row["mean_joint"] <= row["mean_independent"] and row["median_ratio"] <= 1
+        assert 0 <= row["joint_zero"] <= 1 and row["decisions"] > 0
+    assert all(0 <= ratio <= 1 for ratio in numbers["median_joint_over_independent"].values())
+    exact = numbers["exact"]
+    assert {row["method"] for row in exact} == {"fast-lin", "crown"}
+    for row in exact:
+        assert row["independent"] >= row["joint"] >= row["exact"] - 1e-6
+        assert row["exact"] >= row["attack"] - 1e-6 and row["joint"] > 0
+    for ratios in numbers["exact_ratios"].values():
+        assert 0 <= ratios["exact_over_independent"] <= ratios["exact_over_joint"] <= 1 + 1e-6
+    assert claims == []
+    for name in ("certificate_vs_eps", "joint_vs_independent"):
+        assert (out / "figures" / f"11_{name}.png").is_file()
+
+
 RECORD_CHECKS: dict[str, Callable[[dict, list[dict], Path], None]] = {
     "01_certified_bounds": check_01,
     "02_training": check_02,
@@ -330,11 +366,12 @@ RECORD_CHECKS: dict[str, Callable[[dict, list[dict], Path], None]] = {
     "07_runtime": check_07,
     "08_tightness": check_08,
     "09_highway": check_09,
+    "11_solution_certificate": check_11,
 }
 
 
 def test_every_notebook_is_found() -> None:
-    assert len(SOURCES) == 9, [path.name for path in SOURCES]
+    assert len(SOURCES) == 10, [path.name for path in SOURCES]
 
 
 @pytest.mark.notebook
