@@ -42,6 +42,8 @@ seed: int = 0  # the paper's seed file (0-4) of the episodes the decisions come 
 # %matplotlib inline
 # %config InlineBackend.figure_formats = ["retina"]
 
+import time
+
 import joblib
 import matplotlib.pyplot as plt
 import numpy as np
@@ -68,10 +70,11 @@ torch.set_num_threads(1)
 GRID = grid(mode)
 net = q_network(load_model(model_name))
 METHODS = {"fast-lin": "Fast-Lin (paper)", "crown": "CROWN (ours)"}
+n_actions = int(net[-1].out_features)
 MILP_FEASIBILITY = 1e-6  # HiGHS's feasibility tolerances: how far an MILP optimum may be off
-n_cases = {"smoke": 4, "quick": 12, "full": 20}[mode]
+n_cases = {"smoke": 4, "quick": 12, "full": 16}[mode]
 exact_eps = {"smoke": [0.1], "quick": [0.05, 0.1], "full": [0.05, 0.1, 0.2]}[mode]
-n_exact = {"smoke": 1, "quick": 3, "full": 5}[mode]
+n_exact = {"smoke": 1, "quick": 3, "full": 4}[mode]
 workers = 1 if mode == "smoke" else n_jobs  # smoke: starting workers costs more than it saves
 
 # %% [markdown]
@@ -185,6 +188,7 @@ eps_grid = [e for e in GRID.eps if e > 0]
 cases = np.tile(paper_cases(seed, n_cases), (len(eps_grid), 1, 1))
 eps_column = np.repeat(eps_grid, n_cases)
 decisions, trajectories = [], {}
+start = time.perf_counter()
 for method in METHODS:
     policy = CARRLPolicy(net, 0.0, sensor=SENSED_POSITION, method=method, certificate="joint")
     for kind, perturbation in (("none", None),
@@ -201,6 +205,7 @@ for method in METHODS:
             "independent": solution_certificate(lower, upper, traj.certified[t, e]),
             "joint": traj.certificate[t, e]}))
 decisions = pd.concat(decisions, ignore_index=True)
+rollout_s = time.perf_counter() - start
 if (decisions["joint"] > decisions["independent"]).any():
     raise AssertionError("a joint certificate above the independent one")
 uncertified = decisions[decisions["independent"] > 0]
@@ -274,7 +279,9 @@ for eps in exact_eps:
         jobs += [joblib.delayed(exact_rows)(method, eps, i, state) for method in METHODS]
 if not jobs:
     raise ValueError(f"no decision within 2 m at eps {exact_eps}: choose eps values of the grid")
+start = time.perf_counter()
 exact = pd.DataFrame(joblib.Parallel(n_jobs=workers)(jobs))
+exact_s = time.perf_counter() - start
 tol = MILP_FEASIBILITY
 chain = ((exact["independent"] >= exact["joint"]) & (exact["joint"] >= exact["exact"] - tol)
          & (exact["exact"] >= exact["attack"] - tol))
@@ -298,13 +305,16 @@ display(Markdown(
                 f"**{r['exact_over_independent']:.2f}**" for m, r in ratios.items()
                 if r["exact_over_joint"] is not None)
     + ". The attack found the exact value in "
-    f"**{int((exact['exact'] - exact['attack'] <= 1e-4).sum())}** of {len(exact)} decisions."))
+    f"**{int((exact['exact'] - exact['attack'] <= 1e-4).sum())}** of {len(exact)} decisions. "
+    f"Cost on this machine: the episodes of the previous section {rollout_s:.0f} s, the "
+    f"{len(exact) * (n_actions - 1)} exact programs {exact_s:.0f} s ({workers} worker(s))."))
 
 record = write_record(out_dir, "11_solution_certificate", {
     "mode": mode, "episodes_per_point": len(GRID.seeds) * GRID.episodes,
     "distribution": distribution, "relation": relation, "tightness": tightness,
     "median_joint_over_independent": overall, "decisions": len(decisions),
-    "exact": exact, "exact_ratios": ratios})
+    "exact": exact, "exact_ratios": ratios,
+    "seconds": {"episodes": rollout_s, "exact": exact_s}})
 
 # %% [markdown]
 # Key numbers of this page, as the test suite checks them (JSON):

@@ -13,7 +13,9 @@ import math
 import numpy as np
 import pytest
 import torch
-from bound_checks import make_problem, sample_ball  # tests/bound_checks.py
+from bound_checks import P_VALUES, bound_problems, make_problem, sample_ball
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from nets import random_net as small_net  # tests/nets.py
 from precision import MILP_FEASIBILITY  # tests/precision.py
 
@@ -25,8 +27,8 @@ from carrl.policy import CARRLPolicy, certified_actions, joint_certificate, solu
 from carrl.threats.suboptimality import worst_differences
 
 
-def _bounds(net, obs, eps, method):
-    qb = q_bounds(net, obs, eps, method=method)
+def _bounds(net, obs, eps, method, p=math.inf):
+    qb = q_bounds(net, obs, eps, p=p, method=method)
     lower, upper = qb.lower.double().numpy(), qb.upper.double().numpy()
     return lower, upper, lower.argmax(axis=1)
 
@@ -55,6 +57,27 @@ def test_difference_bounds_are_sound_and_fast_lin_ibp_never_looser(method, sizes
     joint = joint_certificate(lower, upper, chosen, margins, certified)
     independent = solution_certificate(lower, upper, certified)
     assert np.all(joint <= independent) and np.all(joint >= worst.max(axis=1) - 1e-9)
+
+
+@settings(deadline=None)  # examples per run: the profile's (conftest.py)
+@given(problem=bound_problems(), p=st.sampled_from(P_VALUES))
+def test_difference_bounds_on_random_problems(problem, p) -> None:
+    """Any net, batch, eps and norm: below the sampled differences; Fast-Lin's and IBP's never
+    looser than the bounds apart (the proof); CROWN's is kept from being so by the min."""
+    net, obs, eps, seed = problem
+    eps = np.broadcast_to(eps, obs.shape)
+    for method in MARGIN_METHODS:
+        lower, upper, chosen = _bounds(net, obs, eps, method, p)
+        margins, margin = margin_lower_bounds(net, Ball(obs, eps, p), chosen, method)
+        rows = np.arange(len(chosen))
+        if method != "crown":
+            apart = lower[rows, chosen][:, None] - upper
+            assert np.all(margins >= apart - 2 * margin[:, None])
+        for i in range(len(obs)):
+            points = sample_ball(obs[i], eps[i], p, 100, seed + i)
+            with torch.no_grad():
+                q = net(torch.as_tensor(points)).numpy()
+            assert np.all(margins[i] <= (q[:, [chosen[i]]] - q).min(axis=0) + 1e-9)
 
 
 def test_joint_certificate_bounds_the_exact_suboptimality() -> None:
