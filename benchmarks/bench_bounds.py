@@ -5,7 +5,8 @@ Prints median times (one CPU thread) at batch 1 and batch 1024 on observations t
 other agent's position, ``SENSED_POSITION``): the nominal forward pass (torch, float32, as SB3
 predicts), IBP, Fast-Lin and CROWN for all 11 actions in one pass on the prepared network
 (``bound_arrays``, rounding margin included) in float32 and float64, the CARRL policy's whole
-decision (``CARRLPolicy.decide_checked``: ball, bounds, argmax, certificate), ``q_bounds`` (which
+decision (``CARRLPolicy.decide_checked``: ball, bounds, argmax, certificate; and with the joint
+solution certificate, float64), ``q_bounds`` (which
 also builds and checks the ``Ball``), and the paper's way (one call per action, each recomputing
 the intermediate bounds); the ratios to the nominal pass and the targets; then the mean bound
 width of each method next to the exact (MILP) width.
@@ -99,6 +100,7 @@ def speed_table(net: nn.Sequential, obs: np.ndarray, eps: float, calls: int, rou
     nets = {"float32": prepare(net, torch.float32), "float64": prepare(net, torch.float64)}
     policies = {name: CARRLPolicy(net, eps, sensor=SENSED_POSITION, method="crown",
                                   dtype=prepared.dtype) for name, prepared in nets.items()}
+    joint = CARRLPolicy(net, eps, sensor=SENSED_POSITION, method="crown", certificate="joint")
     per_action = [prepare(one_action_network(net, a)) for a in range(11)]
 
     def nominal() -> torch.Tensor:
@@ -113,6 +115,8 @@ def speed_table(net: nn.Sequential, obs: np.ndarray, eps: float, calls: int, rou
     for dtype, policy in policies.items():
         candidates[f"CARRL decision, crown, {dtype}"] = (
             lambda p=policy: p.decide_checked(obs, errors))
+    candidates["CARRL decision, crown, joint cert."] = (  # float64, + the difference bounds
+        lambda: joint.decide_checked(obs, errors))
     candidates["q_bounds crown (+ Ball)"] = (
         lambda: q_bounds(nets["float32"], obs, ball.eps, math.inf, "crown"))
     candidates["crown, 11 calls (paper)"] = (
