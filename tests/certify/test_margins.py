@@ -148,7 +148,10 @@ def test_the_policy_attaches_the_joint_certificate(method) -> None:
     d, i = joint.decide(obs), independent.decide(obs)
     assert i.certificate_kind == "independent"
     joint.predict(obs[0])  # SB3's predict keeps the certificate beside the bounds
-    assert joint.last_certificate.shape == (1,) and joint.last_certificate[0] == d.certificate[0]
+    # batch 1 and batch 12 sum in other orders: equal within the bounds' rounding (two bounds and
+    # a difference bound of twice their margin, each evaluated twice)
+    assert joint.last_certificate.shape == (1,)
+    assert abs(joint.last_certificate[0] - d.certificate[0]) <= 8 * d.margin[0]
     np.testing.assert_array_equal(d.actions, i.actions)
     assert np.all(d.certificate <= i.certificate) and (d.certificate < i.certificate).any()
     radius = joint.radius(obs)
