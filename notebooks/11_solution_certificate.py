@@ -14,10 +14,11 @@
 # # How much can CARRL's choice give up? A certificate per decision
 #
 # *Beyond the paper (ours).* The journal version of the paper adds "a certificate of solution
-# quality"; we do not have its text, so the definitions here are ours, derived on the
-# {doc}`method page <../method>`. CARRL takes `a_c = argmax_a L(a)`, where `L(a) <= Q(s, a) <=
-# U(a)` for every state `s` in the ε-ball around the observation. Since the true state is in the
-# ball, what the choice can lose against the best action `a*` there is bounded:
+# quality"; we do not have its text, so the definitions here are ours, derived on the method
+# page ("A certificate of solution quality"). CARRL takes `a_c = argmax_a L(a)`, where
+# `L(a) <= Q(s, a) <= U(a)` for every state `s` in the ε-ball around the observation. Since the
+# true state is in the ball, what the choice can lose against the best action `a*` there is
+# bounded:
 #
 # - **independent certificate** `max_a U(a) - max_a L(a)` (free: the bounds CARRL already has);
 # - **joint certificate** `max(0, max_{b != a_c} min(U(b) - L(a_c), -M_L(a_c, b)))`, with
@@ -29,7 +30,7 @@
 # Both are 0 where the choice is certified (no state in the ball makes another action better).
 # Units: Q-values, the DQN's expected discounted return (the episode reward is +1 at the goal,
 # -0.25 on collision). The ball is the sensed-position model's (ε on `p_par, p_orth`, √2 ε on the
-# gap), as on the {doc}`Fig. 3 page <03_robustness_vs_eps>`.
+# gap), as on the Fig. 3 page.
 
 # %% tags=["parameters"]
 mode: str = "full"  # "smoke" (seconds), "quick" (a minute) or "full" (the paper's protocol)
