@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -25,7 +25,7 @@ from threadpoolctl import threadpool_limits
 from carrl.policy import CARRLPolicy
 from carrl.threats.perturbations import Perturbation
 
-__all__ = ["BatchEnv", "EpisodeRecord", "Episodes", "as_policy", "run_episodes"]
+__all__ = ["BatchEnv", "EpisodeRecord", "Episodes", "EpsController", "as_policy", "run_episodes"]
 
 
 class BatchEnv(Protocol):
@@ -43,6 +43,20 @@ class BatchEnv(Protocol):
 
         :param actions: ``(N,)`` actions (those of ended episodes are ignored).
         """
+
+
+@runtime_checkable
+class EpsController(Protocol):
+    """A robustness radius that changes during the episodes (``carrl.experiments.adaptive``).
+
+    ``start(n)`` opens ``n`` episodes; ``errors(observed, rows, step)`` returns the sensor errors
+    ``(len(rows), k)`` CARRL assumes for the running ``rows`` at ``step``, from what they observe
+    now (and, for an estimator, before).
+    """
+
+    def start(self, n: int) -> None: ...
+
+    def errors(self, observed: np.ndarray, rows: np.ndarray, step: int) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -119,7 +133,8 @@ def run_episodes(
     :param policy: a ``CARRLPolicy`` (or a DQN, played nominally).
     :param perturbation: what the sensor gets wrong (None: nothing).
     :param eps: the policy's sensor error, shared or one row per episode ``(N, k)``
-        (``Sensor.errors``; default its own), checked once for the run.
+        (``Sensor.errors``; default its own), checked once for the run; or an ``EpsController``
+        that sets it step by step (checked every step).
     :param keys: ``(N, 2)`` episode keys ``(seed, episode)`` for the noise streams (default
         ``(0, i)``).
     :param default_action: sent for ended rows (ignored by the env).
@@ -144,7 +159,12 @@ def _run(env: BatchEnv, policy: CARRLPolicy, perturbation: Perturbation | None, 
     """
     n = int(env.n)
     keys = np.stack([np.zeros(n, int), np.arange(n)], axis=1) if keys is None else keys
-    errors = policy.errors if eps is None else policy.sensor.errors(eps, n)  # checked once
+    controller = eps if isinstance(eps, EpsController) else None
+    if controller is not None:
+        controller.start(n)
+        errors = policy.errors
+    else:
+        errors = policy.errors if eps is None else policy.sensor.errors(eps, n)  # checked once
     reward = np.zeros(n)
     steps = np.zeros(n, dtype=np.int64)
     n_cert = np.zeros(n, dtype=np.int64)
@@ -163,7 +183,11 @@ def _run(env: BatchEnv, policy: CARRLPolicy, perturbation: Perturbation | None, 
         idx = np.flatnonzero(active)
         true = obs[idx]
         observed = true if perturbation is None else perturbation.perturb(true, idx, t)
-        decision = policy.decide_checked(observed, errors if len(errors) == 1 else errors[idx])
+        if controller is not None:
+            step_errors = policy.sensor.errors(controller.errors(observed, idx, t), len(idx))
+        else:
+            step_errors = errors if len(errors) == 1 else errors[idx]
+        decision = policy.decide_checked(observed, step_errors)
         actions = np.full(n, default_action, dtype=np.int64)
         actions[idx] = decision.actions
         n_cert[idx] += decision.certified
