@@ -13,6 +13,7 @@ parts:
     chapters:
       - file: _generated/09_highway
       - file: _generated/11_solution_certificate
+      - file: _generated/12_adaptive_eps
   - caption: Using the artefact
     chapters:
       - file: reproducing

@@ -356,6 +356,36 @@ def check_11(numbers: dict, claims: list[dict], out: Path) -> None:
         assert (out / "figures" / f"11_{name}.png").is_file()
 
 
+def check_12(numbers: dict, claims: list[dict], out: Path) -> None:
+    """The adaptive-eps page: choices from the grids, on held-out episodes; paired differences
+    consistent with the agents' means; verdicts by the stated rule; the estimate recovers sigma."""
+    g = grid("smoke")
+    assert numbers["mode"] == "smoke" and numbers["test_episodes"] == 8
+    for row in numbers["choice"]:
+        assert row["value"] in (g.eps if row["agent"] == "fixed ε" else (0.5, 1.0))
+        rewards = [r["reward"] for r in numbers["selection"]
+                   if r["noise"] == row["noise"] and r["agent"] == row["agent"]]
+        (best,) = [r["reward"] for r in numbers["selection"] if r["noise"] == row["noise"]
+                   and r["agent"] == row["agent"] and r["value"] == row["value"]]
+        assert best == max(rewards)  # the held-out maximum
+    means = {(r["noise"], r["agent"], r["metric"]): r for r in numbers["results"]}
+    for row in numbers["results"]:
+        assert row["lo"] <= row["mean"] <= row["hi"] and row["n"] == 8
+    for row in numbers["paired"]:
+        expected = (means[row["noise"], row["agent"], row["metric"]]["mean"]
+                    - means[row["noise"], "fixed ε", row["metric"]]["mean"])
+        assert row["difference"] == pytest.approx(expected, abs=1e-12)
+        assert row["lo"] <= row["difference"] <= row["hi"]
+        if row["metric"] == "reward":
+            assert row["verdict"] == ("helps" if row["lo"] > 0 else "hurts" if row["hi"] < 0
+                                      else "no difference shown")
+    (recovered,) = numbers["recovery"]
+    assert recovered["p10"] <= recovered["median"] <= recovered["p90"]
+    assert numbers["recovery_worst_relative"] < 0.15
+    assert claims == []
+    assert (out / "figures" / "12_adaptive_eps.png").is_file()
+
+
 RECORD_CHECKS: dict[str, Callable[[dict, list[dict], Path], None]] = {
     "01_certified_bounds": check_01,
     "02_training": check_02,
@@ -367,11 +397,12 @@ RECORD_CHECKS: dict[str, Callable[[dict, list[dict], Path], None]] = {
     "08_tightness": check_08,
     "09_highway": check_09,
     "11_solution_certificate": check_11,
+    "12_adaptive_eps": check_12,
 }
 
 
 def test_every_notebook_is_found() -> None:
-    assert len(SOURCES) == 10, [path.name for path in SOURCES]
+    assert len(SOURCES) == 11, [path.name for path in SOURCES]
 
 
 @pytest.mark.notebook
