@@ -54,9 +54,19 @@ class EpsController(Protocol):
     now (and, for an estimator, before).
     """
 
-    def start(self, n: int) -> None: ...
+    def start(self, n: int) -> None:
+        """Open ``n`` episodes.
 
-    def errors(self, observed: np.ndarray, rows: np.ndarray, step: int) -> np.ndarray: ...
+        :param n: the number of episodes (rows).
+        """
+
+    def errors(self, observed: np.ndarray, rows: np.ndarray, step: int) -> np.ndarray:
+        """The sensor errors ``(len(rows), k)`` of the running rows at ``step``.
+
+        :param observed: ``(len(rows), n_obs)`` what they observe now.
+        :param rows: their episode indices.
+        :param step: the step.
+        """
 
 
 @dataclass(frozen=True)
