@@ -80,6 +80,25 @@ def test_difference_bounds_on_random_problems(problem, p) -> None:
             assert np.all(margins[i] <= (q[:, [chosen[i]]] - q).min(axis=0) + 1e-9)
 
 
+@pytest.mark.parametrize("method", MARGIN_METHODS)
+def test_large_batches_take_the_moving_columns_path_and_agree(method) -> None:
+    """From 16 balls on, pinned inputs are dropped and the last step reassociated (the kernel's
+    narrow path): the same bounds as ball by ball, within twice the rounding margin."""
+    net, obs, eps = make_problem(11, [6, 12, 12, 5], 20, "vector", 1.0)
+    eps = np.broadcast_to(eps, obs.shape)
+    assert (eps == 0).any(axis=1).all()  # some inputs pinned: the column path is taken
+    chosen = np.arange(20) % 5
+    batch, margin = margin_lower_bounds(net, Ball(obs, eps), chosen, method)
+    for i in range(0, 20, 4):
+        alone, _ = margin_lower_bounds(net, Ball(obs[i:i + 1], eps[i:i + 1]), chosen[i:i + 1],
+                                       method)
+        assert np.all(np.abs(alone[0] - batch[i]) <= 2 * margin[i])
+        points = sample_ball(obs[i], eps[i], math.inf, 200, i)
+        with torch.no_grad():
+            q = net(torch.as_tensor(points)).numpy()
+        assert np.all(batch[i] <= (q[:, [chosen[i]]] - q).min(axis=0) + 1e-9)
+
+
 def test_joint_certificate_bounds_the_exact_suboptimality() -> None:
     """independent >= joint >= exact (MILP) >= sampled, on a small net and five balls."""
     net, obs, eps = make_problem(3, [4, 8, 8, 4], 5, "batched", 0.8)
