@@ -194,6 +194,14 @@ shown = paired.assign(interval=[f"[{lo:+.3f}, {hi:+.3f}]" for lo, hi in
                                 zip(paired["lo"], paired["hi"], strict=True)])
 display(table(shown[["noise", "agent", "metric", "difference", "interval", "verdict"]],
               labels={"difference": "minus fixed ε", "interval": "95 % interval"}, digits=3))
+fewer = shown[(shown["metric"] == "collided") & (shown["hi"] < 0)]
+display(Markdown(
+    "By the rule on reward: " + "; ".join(
+        f"{r.agent} under {r.noise} noise **{r.verdict}**"
+        for r in shown[shown["metric"] == "reward"].itertuples())
+    + ". Fewer collisions than the fixed ε, interval excluding 0: "
+    + (", ".join(f"{r.agent} under {r.noise} noise ({100 * r.difference:+.1f} pp)"
+                 for r in fewer.itertuples()) if len(fewer) else "none") + "."))
 
 # %% [markdown]
 # ## Does the estimator see the noise?
