@@ -76,6 +76,8 @@ def cache_key(config: SweepConfig, net: torch.nn.Module) -> dict[str, Any]:
         del fields["magnitude_scale"]
     if fields["defense"] == "carrl":  # likewise
         del fields["defense"]
+    if fields["certificate"] == "independent":  # likewise
+        del fields["certificate"]
     return {
         "format": SWEEP_FORMAT,
         "config": json.loads(json.dumps(fields, default=list)),

@@ -394,6 +394,72 @@ def check_10(numbers: dict, claims: list[dict], out: Path) -> None:
     assert (out / "figures" / "10_adversarial_curves.png").is_file()
 
 
+def check_11(numbers: dict, claims: list[dict], out: Path) -> None:
+    """The certificate page: its distribution is the Fig. 3 smoke grid's; every decision's joint
+    certificate is at most its independent one; independent >= joint >= exact >= attack."""
+    g = grid("smoke")
+    per_point = len(g.seeds) * g.episodes
+    assert numbers["mode"] == "smoke" and numbers["episodes_per_point"] == per_point
+    distribution = numbers["distribution"]
+    fast_lin = [row for row in distribution if row["method"] == "fast-lin"]
+    crown = [row for row in distribution if row["method"] == "crown"]
+    assert len(fast_lin) == len(g.eps) * (1 + len(g.fgst) + len(g.uniform))
+    assert len(crown) == len(g.eps) * (1 + len(g.named_fgst) + len(g.named_uniform))
+    for row in distribution:
+        assert row["n"] == per_point and 0 <= row["collided"] <= 1
+        assert 0 <= row["p10_mean"] <= row["median_mean"] <= row["p90_mean"] <= row["max_max"]
+        if row["eps"] == 0:  # the nominal DQN: every decision certified (no near ties here)
+            assert row["max_max"] == 0
+    assert any(row["median_mean"] > 0 for row in distribution if row["eps"] > 0)
+    assert {row["method"] for row in numbers["relation"]} == {"Fast-Lin (paper)", "CROWN (ours)"}
+    for row in numbers["relation"]:
+        assert row["auc_collision"] is None or 0 <= row["auc_collision"] <= 1
+    for row in numbers["tightness"]:
+        assert 0 <= row["mean_joint"] <= row["mean_independent"] and row["median_ratio"] <= 1
+        assert 0 <= row["joint_zero"] <= 1 and row["decisions"] > 0
+    assert all(0 <= ratio <= 1 for ratio in numbers["median_joint_over_independent"].values())
+    exact = numbers["exact"]
+    assert {row["method"] for row in exact} == {"fast-lin", "crown"}
+    for row in exact:
+        assert row["independent"] >= row["joint"] >= row["exact"] - 1e-6
+        assert row["exact"] >= row["attack"] - 1e-6 and row["joint"] > 0
+    for ratios in numbers["exact_ratios"].values():
+        assert 0 <= ratios["exact_over_independent"] <= ratios["exact_over_joint"] <= 1 + 1e-6
+    assert claims == []
+    for name in ("certificate_vs_eps", "joint_vs_independent"):
+        assert (out / "figures" / f"11_{name}.png").is_file()
+
+
+def check_12(numbers: dict, claims: list[dict], out: Path) -> None:
+    """The adaptive-eps page: choices from the grids, on held-out episodes; paired differences
+    consistent with the agents' means; verdicts by the stated rule; the estimate recovers sigma."""
+    g = grid("smoke")
+    assert numbers["mode"] == "smoke" and numbers["test_episodes"] == 8
+    for row in numbers["choice"]:
+        assert row["value"] in (g.eps if row["agent"] == "fixed ε" else (0.5, 1.0))
+        rewards = [r["reward"] for r in numbers["selection"]
+                   if r["noise"] == row["noise"] and r["agent"] == row["agent"]]
+        (best,) = [r["reward"] for r in numbers["selection"] if r["noise"] == row["noise"]
+                   and r["agent"] == row["agent"] and r["value"] == row["value"]]
+        assert best == max(rewards)  # the held-out maximum
+    means = {(r["noise"], r["agent"], r["metric"]): r for r in numbers["results"]}
+    for row in numbers["results"]:
+        assert row["lo"] <= row["mean"] <= row["hi"] and row["n"] == 8
+    for row in numbers["paired"]:
+        expected = (means[row["noise"], row["agent"], row["metric"]]["mean"]
+                    - means[row["noise"], "fixed ε", row["metric"]]["mean"])
+        assert row["difference"] == pytest.approx(expected, abs=1e-12)
+        assert row["lo"] <= row["difference"] <= row["hi"]
+        if row["metric"] == "reward":
+            assert row["verdict"] == ("helps" if row["lo"] > 0 else "hurts" if row["hi"] < 0
+                                      else "no difference shown")
+    (recovered,) = numbers["recovery"]
+    assert recovered["p10"] <= recovered["median"] <= recovered["p90"]
+    assert numbers["recovery_worst_relative"] < 0.15
+    assert claims == []
+    assert (out / "figures" / "12_adaptive_eps.png").is_file()
+
+
 RECORD_CHECKS: dict[str, Callable[[dict, list[dict], Path], None]] = {
     "01_certified_bounds": check_01,
     "02_training": check_02,
@@ -405,11 +471,13 @@ RECORD_CHECKS: dict[str, Callable[[dict, list[dict], Path], None]] = {
     "08_tightness": check_08,
     "09_highway": check_09,
     "10_adversarial_agents": check_10,
+    "11_solution_certificate": check_11,
+    "12_adaptive_eps": check_12,
 }
 
 
 def test_every_notebook_is_found() -> None:
-    assert len(SOURCES) == 10, [path.name for path in SOURCES]
+    assert len(SOURCES) == 12, [path.name for path in SOURCES]
 
 
 @pytest.mark.notebook
