@@ -331,7 +331,7 @@ def fig3_claims(frame: pd.DataFrame, grid: RobustnessGrid, *,
         judgement, gains = strongest_gain({m: fit for (k, m), fit in fits.items() if k == kind})
         claims.append(Claim.judged(
             "Fig. 3a/c", CLAIMS["fig3_strongest"],
-            f"{kind}, held-out: collision reduction (ε = 0 -> best ε), percentage points: "
+            f"{kind}, cross-fitted: collision reduction (ε = 0 -> best ε), percentage points: "
             + (", ".join(f"{m:g} m: {100 * g:.1f}" for m, g in gains.items()) or "none"),
             judgement,
             f"collision reduction (best ε {held}) at the grid's strongest non-zero {kind} "
