@@ -103,6 +103,9 @@ SHIPPED: dict[str, ShippedModel] = {
         "collision-avoidance", "collision_avoidance_dqn", "collision-avoidance"
     ),
     "highway": ShippedModel("highway", "highway_dqn", "highway"),  # ours
+    # ours; loading it needs the optional extra carrl[minatar] (its network's module)
+    "minatar-breakout": ShippedModel("minatar-breakout", "minatar_breakout_dqn",
+                                     "minatar-breakout"),
 }
 """The shipped models by name."""
 
@@ -203,5 +206,7 @@ def load_model(name_or_path: str | os.PathLike[str]) -> DQN:
         raise ValueError(f"{path} is not an SB3 model archive (not a valid zip file)")
     try:
         return DQN.load(path, device="cpu")
+    except ImportError:  # a model whose classes live in an optional extra (MinAtar's network)
+        raise
     except Exception as error:  # SB3 raises assorted errors for damaged archives
         raise ValueError(f"{path} is not a loadable SB3 DQN model: {error}") from error

@@ -8,7 +8,8 @@ set (with defaults and checks), the factory that builds a batch of episodes from
 
 Built in (``BUILT_IN``): ``"collision-avoidance"`` (the paper's pedestrian domain: the paper's
 own test cases by default, the other agent's policy cycling with the case index),
-``"cartpole"`` and ``"highway"`` (ours). Each lives in its package ``carrl.domains.<name>``,
+``"cartpole"``, ``"highway"`` and ``"minatar-breakout"`` (ours; the optional extra
+``carrl[minatar]``). Each lives in its package ``carrl.domains.<name>``,
 which registers its ``Domain`` when imported; ``get_domain`` imports it on first use, so that
 importing the sweeps imports no simulator it does not run (highway-env and pygame take most of a
 second). Nothing above this package names an environment.
@@ -66,6 +67,10 @@ class Domain:
     evaluation seed)."""
     selection_score: Callable[[Any], float] | None = None
     """``selection_score(result)``: a checkpoint's score from its ``Episodes`` on that batch."""
+    make_dqn: Callable[[Any, Mapping[str, Any], int, int], Any] | None = None
+    """``make_dqn(venv, dqn_kwargs, seed, total_steps)``: the untrained SB3 ``DQN`` of a domain
+    whose network is not ``MlpPolicy``'s (MinAtar's conv net, optimizer and epsilon schedule);
+    None: ``DQN("MlpPolicy", ...)`` with the config's ``net_arch``."""
     roundings_per_step: int = 1
     """float64 roundings per step behind the reward and metrics of an episode
     (``carrl.certify.rounding``): 1 where a step's reward is an exact number (the sparse
@@ -96,6 +101,8 @@ BUILT_IN: dict[str, tuple[str, str]] = {
     "collision-avoidance": (ENV_IDS["collision-avoidance"], "carrl.domains.collision_avoidance"),
     "cartpole": ("CartPole-v1", "carrl.domains.cartpole"),
     "highway": (ENV_IDS["highway"], "carrl.domains.highway"),
+    # needs the optional extra carrl[minatar] (MinAtar is GPL-3.0): ImportError saying so
+    "minatar-breakout": (ENV_IDS["minatar-breakout"], "carrl.domains.minatar"),
 }
 """The built-in domains, registered by their package on first use: name -> (env id, package)."""
 

@@ -1,6 +1,7 @@
 """Shipped sweep results: rows too slow to recompute in a notebook, shipped and verified.
 
-The highway sweeps take about an hour on two cores (highway-env steps ~50 times per second), so
+The highway sweeps take about an hour on two cores (highway-env steps ~50 times per second), and
+the MinAtar ones about half an hour on one (a certified decision on its conv net costs ~8 ms), so
 their rows ship as package data, ``carrl/data/results/<name>.parquet``, with a JSON sidecar that
 records what made them: every sweep's cache key (its config, the network's and the model file's
 sha256, the code's digest), the package version and the git commit. A shipped table must never
@@ -124,8 +125,23 @@ RESULTS: dict[str, ShippedResults] = {
               "road a quarter of those along it (uniform noise and PGD of 4 m along, 1 m "
               "across), CARRL with the scalar eps of 4 m or the per-component eps (4 m, 1 m).",
     ),
+    "minatar": ShippedResults(
+        name="minatar",
+        model="minatar-breakout",
+        sweeps={
+            "pixels": {"domain": "minatar-breakout", "eps": (0.0, 0.005, 0.01, 0.02),
+                       "perturbations": {"none": [0.0], "uniform": [0.2, 0.4],
+                                         "fgst": [0.01, 0.02], "pgd": [0.01, 0.02]}},
+        },
+        notes="CARRL on the shipped MinAtar Breakout DQN (needs carrl[minatar]). Errors on "
+              "every pixel of the 4x10x10 image, in its units (a pixel is 0 or 1): no "
+              "perturbation, uniform noise of 0.2 and 0.4, FGST and PGD (10 steps) of 0.01 and "
+              "0.02 (L_inf); CARRL with eps 0 (the DQN), 0.005, 0.01 and 0.02 over the same "
+              "L_inf ball, Fast-Lin bounds.",
+    ),
 }
-"""The shipped tables by name (the notebook of the highway domain renders ``"highway"``)."""
+"""The shipped tables by name (the highway page renders ``"highway"``, the MinAtar page
+``"minatar"``)."""
 
 
 def _spec(name: str) -> ShippedResults:
