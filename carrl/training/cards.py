@@ -42,6 +42,7 @@ from carrl.training.card_text import (
     collision_avoidance_bar,
     find_point,
     highway_bar,
+    minatar_bar,
 )
 from carrl.training.card_text import render_card as render_with
 from carrl.training.train import get_config, new_run_folder
@@ -93,6 +94,23 @@ CARDS: dict[str, CardSpec] = {
               "another car, survived: it drove the 30 s without a crash; speed: the ego car's "
               "mean speed. The CARRL curves over eps, noise and attacks (5 x 100 episodes per "
               "point) are the shipped sweep rows of the highway notebook.")),
+    "minatar-breakout": CardSpec(
+        domain="minatar-breakout", eps_values=(0.0,),
+        perturbations={"none": [0.0], "uniform": [0.2]}, bar=minatar_bar,
+        # 20 episodes per seed (100 per point): the CARRL curves over eps, noise and attacks
+        # (5 x 100 episodes per point) are the shipped sweep rows of the MinAtar page
+        episodes_per_seed=20,
+        labels={"reward": "score", "collided": "game over %",
+                "reached_goal": "goal % (Breakout has none)"},
+        rates="game-over rates", ship="carrl train minatar-breakout --ship",
+        network="`CnnPolicy` with the MinAtar paper's conv extractor `MinAtarCNN`, non-dueling",
+        digits=2,
+        text=(" Ours, beyond the paper: MinAtar Breakout (the optional extra carrl[minatar], "
+              "GPL-3.0); episode e of seed s is the game of reset seed `episode_seed(s, e)`, "
+              "sticky actions 0.1; score: bricks broken; game over: the ball was lost (every "
+              "episode ends so, or at 1,000 frames). Noise adds to every pixel of the 4x10x10 "
+              "image. The CARRL curves over eps, noise and attacks (5 x 100 episodes per point) "
+              "are the shipped sweep rows of the MinAtar page.")),
 }
 """Every shipped model's card: its grid (the quality bar's points) and how it is written."""
 
