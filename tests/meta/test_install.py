@@ -131,9 +131,15 @@ def test_installed_console_script(installed: Path) -> None:
 # ---------------------------------------------------------------------------- dependencies
 
 
-def _third_party_imports() -> set[str]:
+OPTIONAL_IMPORTS = {"minatar": ("minatar", "carrl/domains/minatar/env.py")}
+"""Imports of an optional extra (GPL-3.0 MinAtar): the extra, and the one module importing it."""
+
+
+def _third_party_imports(where: str | None = None) -> set[str]:
     names = set()
     for file in (ROOT / "carrl").rglob("*.py"):
+        if where is not None and file.relative_to(ROOT).as_posix() != where:
+            continue
         for node in ast.walk(ast.parse(file.read_text())):
             if isinstance(node, ast.Import):
                 names |= {alias.name.split(".")[0] for alias in node.names}
@@ -154,9 +160,17 @@ def _lock() -> dict[str, str]:
 def test_every_import_of_the_package_is_a_declared_dependency() -> None:
     core = PYPROJECT["project"]["dependencies"]
     declared = {canonicalize_name(Requirement(r).name) for r in core}
-    imported = {canonicalize_name(IMPORT_TO_DIST.get(n, n)) for n in _third_party_imports()}
+    every = _third_party_imports()
+    imported = {canonicalize_name(IMPORT_TO_DIST.get(n, n)) for n in every - set(OPTIONAL_IMPORTS)}
     assert imported, "no third-party import found: the scan is broken"
     assert imported <= declared, f"imported but not declared: {sorted(imported - declared)}"
+    extras = PYPROJECT["project"]["optional-dependencies"]
+    for name, (extra, module) in OPTIONAL_IMPORTS.items():
+        assert name in every and name in _third_party_imports(module)
+        assert any(Requirement(r).name.lower() == name for r in extras[extra])
+        others = {f.relative_to(ROOT).as_posix() for f in (ROOT / "carrl").rglob("*.py")
+                  if name in _third_party_imports(f.relative_to(ROOT).as_posix())}
+        assert others == {module}, f"{name} (an optional extra) imported outside {module}"
 
 
 def test_the_lock_satisfies_the_declared_ranges() -> None:

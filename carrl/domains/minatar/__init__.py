@@ -27,9 +27,13 @@ from carrl import ENV_IDS
 from carrl.domains import Domain, register_domain, with_defaults
 from carrl.threats.sensor import DirectSensor
 
+# MinAtar first: without the extra, every import of this package (and so loading the shipped
+# model, whose archive names .agent's classes) fails here, before any submodule is imported.
+from .env import GAMES, MINATAR_VERSION, MinAtarEnv, picture
+
+# isort: split
 from .agent import PAPER_DQN, MinAtarCNN, PaperEpsilon, make_minatar_dqn
 from .batched import MinAtarBatch, episode_seed
-from .env import GAMES, MINATAR_VERSION, MinAtarEnv, picture
 
 __all__ = ["ACTIONS", "CHANNELS", "DEFAULT_MAX_STEPS", "DOMAIN", "ENV_ID", "GAMES",
            "IMAGE_SHAPE", "MINATAR_VERSION", "OBS_NAMES", "PAPER_DQN", "PIXELS", "MinAtarBatch",

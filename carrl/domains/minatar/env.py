@@ -16,7 +16,8 @@ network's input units, and SB3 applies no ``/255`` (the Box is float32, not a ui
 Everything else is MinAtar's ``Environment``: sticky actions with probability 0.1 and difficulty
 ramping (the paper's defaults), the full 6-action set (the paper's results use it; ``minimal=True``
 gives the game's minimal set), no time limit unless ``max_episode_steps`` is given. One numpy
-``RandomState`` drives the game and the sticky-action coin; ``reset(seed=s)`` reseeds it.
+``RandomState`` drives the game and the sticky-action coin; ``reset(seed=s)`` reseeds it, and
+every reset starts from the no-op as the last action (MinAtar keeps the previous episode's).
 """
 
 from __future__ import annotations
@@ -107,6 +108,10 @@ class MinAtarEnv(gym.Env[np.ndarray, np.int64]):
         super().reset(seed=seed)
         if seed is not None:
             self.game.seed(int(seed))
+        # MinAtar's reset keeps the previous episode's last action, which a sticky action can
+        # repeat at the first frame; a fresh Environment starts from action 0, so every episode
+        # does here: an episode is a function of its seed alone.
+        self.game.last_action = 0
         self.game.reset()
         self._steps = 0
         return self._obs(), {}
