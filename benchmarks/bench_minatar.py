@@ -182,7 +182,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--eps", type=float, default=0.01, help="L_inf radius on every pixel")
     parser.add_argument("--rounds", type=int, default=5)
-    parser.add_argument("--balls", type=int, default=10, help="balls for the MILP comparison")
+    parser.add_argument("--balls", type=int, default=3, help="balls for the MILP comparison")
     parser.add_argument("--clock", choices=tuple(CLOCKS), default="process")
     parser.add_argument("--batch", type=int, default=1024, help="the large batch")
     args = parser.parse_args()

@@ -12,6 +12,7 @@ parts:
   - caption: Beyond the paper (ours)
     chapters:
       - file: _generated/09_highway
+      - file: _generated/12_minatar
   - caption: Using the artefact
     chapters:
       - file: reproducing

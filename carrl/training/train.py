@@ -208,28 +208,17 @@ CONFIGS: dict[str, TrainConfig] = {
         stem=SHIPPED["minatar-breakout"].stem,
         net_arch=(),  # the conv extractor and its 128 units: carrl.domains.minatar.agent
         total_timesteps=250_000,
-        # The MinAtar paper's script (examples/dqn.py), as carrl.domains.minatar.agent.PAPER_DQN;
-        # its network, centered RMSProp, epsilon schedule and no gradient clipping are set by
-        # the domain's make_dqn (make_minatar_dqn).
-        dqn={
-            "buffer_size": 100_000,
-            "batch_size": 32,
-            "learning_rate": 2.5e-4,
-            "learning_starts": 5_000,
-            "train_freq": 1,
-            "gradient_steps": 1,
-            "target_update_interval": 1_000,
-            "gamma": 0.99,
-        },
+        # The MinAtar paper's script, as carrl.domains.minatar.agent.PAPER_DQN; the network,
+        # optimizer, epsilon schedule and no clipping come from the domain's make_dqn.
+        dqn={"buffer_size": 100_000, "batch_size": 32, "learning_rate": 2.5e-4,
+             "learning_starts": 5_000, "train_freq": 1, "gradient_steps": 1,
+             "target_update_interval": 1_000, "gamma": 0.99},
         notes=(
-            "Ours, beyond the paper: MinAtar Breakout (minatar 1.0.15, GPL-3.0, the optional "
-            "extra carrl[minatar]; full 6-action set, sticky actions 0.1, difficulty ramping) "
-            "with the MinAtar paper's DQN: Conv2d(4, 16, 3) -> ReLU -> Linear(1024, 128) -> ReLU "
-            "-> Linear(128, 6) (SB3 CnnPolicy with the MinAtarCNN extractor, net_arch=[]), "
-            "centered RMSProp (alpha 0.95, eps 0.01, no momentum), no gradient clipping, "
-            "epsilon 1 for the 5,000 replay-start frames, then linear to 0.1 over 100,000 "
-            "frames. 250,000 frames (the paper trains 5M): what one CPU thread here learns in "
-            "about 50 minutes (84 frames/s). No checkpoint selection: the last weights ship."
+            "Ours, beyond the paper: MinAtar Breakout (minatar 1.0.15, GPL-3.0, extra "
+            "carrl[minatar]; 6 actions, sticky 0.1, ramping) and the MinAtar paper's DQN: conv "
+            "4->16 3x3, ReLU, 1024->128, ReLU, 128->6 (CnnPolicy, MinAtarCNN, net_arch=[]), "
+            "centered RMSProp, no clipping, epsilon 1 for 5k frames then to 0.1 over 100k; 250k "
+            "frames (the paper: 5M), ~50 min on one CPU thread. No checkpoint selection."
         ),
     ),
 }
@@ -425,11 +414,9 @@ def build_model(config: TrainConfig, seed: int, env: VecEnv | None = None) -> DQ
     :param env: the training env (default ``make_train_env(config, seed)``).
     """
     env = make_train_env(config, seed) if env is None else env
-    make_dqn = get_domain(config.env).make_dqn
-    if make_dqn is not None:  # a domain with its own network (MinAtar's conv net)
-        model = make_dqn(env, config.dqn_kwargs(), seed, config.total_timesteps)
-    else:
-        model = DQN("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **config.dqn_kwargs())
+    make_dqn = get_domain(config.env).make_dqn  # a domain's own network (MinAtar's conv net)
+    model = DQN("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **config.dqn_kwargs()) \
+        if make_dqn is None else make_dqn(env, config.dqn_kwargs(), seed, config.total_timesteps)
     model.set_logger(Logger(folder=None, output_formats=[]))  # no /tmp/SB3-* folder, no files
     return model
 

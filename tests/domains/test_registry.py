@@ -12,6 +12,8 @@ from carrl.domains import BUILT_IN, DOMAINS, Domain, domain_names, get_domain, w
 
 @pytest.mark.parametrize("name", sorted(BUILT_IN))
 def test_each_built_in_domain_carries_what_sweeps_and_training_need(name: str) -> None:
+    if name == "minatar-breakout":
+        pytest.importorskip("minatar", reason="pip install carrl[minatar]")
     domain = get_domain(name)
     assert domain.name == name and get_domain(domain.env_id) is domain
     assert domain.n_obs == len(domain.obs_names) and domain.n_actions >= 2

@@ -83,7 +83,7 @@ def check_02(numbers: dict, claims: list[dict], out: Path) -> None:
     """The page's runs and final rates are the shipped logs' and records'."""
     assert numbers["mode"] == "smoke" and claims == []
     for name, config in CONFIGS.items():
-        if name == "highway":
+        if name in ("highway", "minatar-breakout"):  # their own pages show their training
             continue
         files = shipped_model(name).files()
         log = pd.read_csv(files.log)
@@ -320,6 +320,53 @@ def check_09(numbers: dict, claims: list[dict], out: Path) -> None:
     assert (out / "recordings" / numbers["recording"]).stat().st_size > 1000
 
 
+def check_12(numbers: dict, claims: list[dict], out: Path) -> None:
+    """MinAtar (ours): verified shipped rows, the training comparison, the curves' points."""
+    rows, sidecar = load_shipped_rows("minatar")
+    assert numbers["mode"] == "smoke" and claims == []
+    assert numbers["verified"] == {"seeds": [0], "episodes": 1, "kinds": ["pgd"]}
+    assert numbers["shipped_rows"] == len(rows) == 5 * 100 * 4 * 7
+    assert numbers["model_sha256"] == sidecar["model_sha256"]
+    first = rows[(rows["seed"] == 0) & (rows["episode"] == 0)]
+    assert numbers["verified_rows"] == (first["perturbation"] == "pgd").sum() == 8
+    checked = numbers["verification"]
+    assert checked["rows"] == numbers["verified_rows"] and checked["mismatches"] == 0
+    assert checked["tie_divergent"] == 0 and checked["values"] > checked["rows"]
+    log = pd.read_csv(shipped_model("minatar-breakout").files().log)
+    training = numbers["training"]
+    for frames, paper in training["paper"].items():
+        ours = log.loc[log["timesteps"] <= int(frames), "mean_reward_100"].iloc[-1]
+        assert training["ours"][frames] == pytest.approx(ours, rel=1e-12)
+        gap = ours - paper
+        assert training["verdicts"][frames] == (
+            "matches" if abs(gap) <= 1 else ("below" if gap < 0 else "above"))
+    nominal = rows[(rows["perturbation"] == "none") & (rows["eps"] == 0)]
+    assert numbers["nominal"]["mean"] == pytest.approx(nominal["reward"].mean())
+    lo, hi = numbers["nominal"]["ci95"]
+    assert lo <= numbers["nominal"]["mean"] <= hi and lo > 2 * numbers["random_score"]
+    groups = rows.groupby(["perturbation", "magnitude"])
+    assert len(numbers["best_eps"]) == groups.ngroups == 7
+    for point in numbers["best_eps"]:
+        score = groups.get_group((point["perturbation"], point["magnitude"])).groupby(
+            "eps")["reward"].mean()
+        assert point["dqn_score"] == pytest.approx(score[0.0])
+        assert point["best_eps"] > 0
+        assert point["carrl_score"] == pytest.approx(score[score.index > 0].max())
+        assert point["carrl_higher"] == (point["carrl_ci95"][0] > point["dqn_ci95"][1])
+    for row in numbers["looseness"]:  # tighter relaxations, never above the sampled minimum
+        assert row["Q − Q_L, ibp"] >= row["Q − Q_L, fast-lin"] >= row["Q − sampled min"] > 0
+        assert row["Q − Q_L, crown"] >= row["Q − sampled min"]
+    recording = numbers["recording"]
+    key = rows[(rows["perturbation"] == "pgd") & (rows["magnitude"] == recording["attack_eps"])
+               & (rows["seed"] == recording["key"][0]) & (rows["episode"] == recording["key"][1])]
+    for policy, eps in (("dqn", 0.0), ("carrl", recording["eps"])):
+        row = key[key["eps"] == eps].iloc[0]
+        assert recording[policy] == [row["reward"], row["steps"]]
+    for name in ("training", "curves"):
+        assert (out / "figures" / f"12_minatar_{name}.png").is_file()
+    assert (out / "recordings" / recording["file"]).stat().st_size > 1000
+
+
 RECORD_CHECKS: dict[str, Callable[[dict, list[dict], Path], None]] = {
     "01_certified_bounds": check_01,
     "02_training": check_02,
@@ -330,11 +377,12 @@ RECORD_CHECKS: dict[str, Callable[[dict, list[dict], Path], None]] = {
     "07_runtime": check_07,
     "08_tightness": check_08,
     "09_highway": check_09,
+    "12_minatar": check_12,
 }
 
 
 def test_every_notebook_is_found() -> None:
-    assert len(SOURCES) == 9, [path.name for path in SOURCES]
+    assert len(SOURCES) == 10, [path.name for path in SOURCES]
 
 
 @pytest.mark.notebook

@@ -43,7 +43,8 @@ def test_card_describes_the_shipped_file(name: str) -> None:
     assert files.log.is_file()
     assert card["evaluation"]["seeds"] == [0, 1, 2, 3, 4]
     assert card["evaluation"]["episodes_per_seed"] == C.card_episodes(name)
-    assert C.card_episodes(name) == (10 if name == "highway" else 100)  # highway: 50 per point
+    # highway: 50 per point; MinAtar: 100 per point (its curves are the shipped rows)
+    assert C.card_episodes(name) == {"highway": 10, "minatar-breakout": 20}.get(name, 100)
 
 
 def _card_rows_from_shipped_highway(config) -> pd.DataFrame:
@@ -97,6 +98,8 @@ def test_every_card_number_is_recomputed(name: str) -> None:
     episodes of the shipped highway rows' iso sweep, whose live recomputation
     (tests/test_highway_eval.py) verifies them: the card is recomputed from those rows, which
     saves highway-env's 100 slow episodes here."""
+    if name == "minatar-breakout":
+        pytest.importorskip("minatar", reason="pip install carrl[minatar]")
     card = _card(name)
     evaluation = card["evaluation"]
     config = C.card_config(name, M.shipped(name).files().model, evaluation["seeds"],

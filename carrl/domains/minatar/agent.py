@@ -34,8 +34,8 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, NatureC
 from stable_baselines3.common.vec_env import VecEnv
 from torch import nn
 
-__all__ = ["ANNEAL_FRAMES", "FINAL_EPS", "PAPER_DQN", "MinAtarCNN", "PaperEpsilon",
-           "make_minatar_dqn"]
+__all__ = ["ANNEAL_FRAMES", "FINAL_EPS", "PAPER_BREAKOUT_CURVE", "PAPER_DQN", "RANDOM_SCORE",
+           "MinAtarCNN", "PaperEpsilon", "make_minatar_dqn"]
 
 PAPER_DQN: dict[str, Any] = {
     "buffer_size": 100_000,
@@ -51,6 +51,16 @@ PAPER_DQN: dict[str, Any] = {
 epsilon are set by ``make_minatar_dqn``."""
 ANNEAL_FRAMES = 100_000
 FINAL_EPS = 0.1
+PAPER_BREAKOUT_CURVE = {50_000: 1.3, 75_000: 3.9, 100_000: 4.5, 125_000: 4.9, 150_000: 5.4,
+                        175_000: 5.7, 200_000: 6.1, 225_000: 6.4, 250_000: 6.8}
+"""The MinAtar paper's Breakout DQN learning curve (mean return of the last 100 training
+episodes, epsilon-greedy, 30 runs; DQN with experience replay) at our frame counts, read off the
+learning-curve figure its repository's README publishes (``img/learning_curves.gif``) from the
+axis ticks (~23 pixels per return unit): +-0.2 in return, worse below 75k frames where the
+curves overlap."""
+RANDOM_SCORE = 0.5
+"""Breakout's return under uniformly random play (MinAtar's README; our first 10,000 frames,
+all random: 0.48)."""
 
 
 class MinAtarCNN(NatureCNN):
