@@ -34,6 +34,7 @@ try:
         PaperEpsilon,
         episode_seed,
     )
+    from carrl.domains.minatar.recording import MinAtarEpisode, record_minatar
 except ImportError:
     HAVE_MINATAR = False
 else:
@@ -182,3 +183,25 @@ def test_the_training_config_builds_the_shipped_network(model) -> None:
     schedule = PaperEpsilon(250_000)
     assert schedule(1.0) == 1.0 and schedule(1 - 5_000 / 250_000) == 1.0
     assert np.isclose(schedule(1 - 55_000 / 250_000), 0.55) and np.isclose(schedule(0.0), 0.1)
+
+
+@needs_minatar
+def test_a_recording_holds_both_episodes_and_bad_input_is_refused(tmp_path) -> None:
+    rng = np.random.default_rng(0)
+    true = (rng.uniform(size=(3, 4, 10, 10)) < 0.2).astype(np.float32)
+    observed = true + rng.uniform(-0.01, 0.01, size=true.shape)
+    episodes = [MinAtarEpisode(key=(0, 0), true=true, observed=observed, eps=np.full(
+        true.shape, eps), actions=np.array([0, 1, 3]), q_values=rng.normal(size=(3, 6)),
+        q_lower=rng.normal(size=(3, 6)) - 1, reward=1.0, outcome="game over")
+        for eps in (0.0, 0.01)]
+    path = record_minatar(tmp_path / "sub" / "ep.rrd", episodes, ["dqn", "carrl"])
+    assert path.is_file() and path.stat().st_size > 1000
+    assert list(path.parent.iterdir()) == [path]  # written atomically, nothing left beside
+    with pytest.raises(ValueError, match="distinct identifiers"):
+        record_minatar(tmp_path / "x.rrd", episodes, ["dqn", "dqn"])
+    with pytest.raises(ValueError, match="one label per episode"):
+        record_minatar(tmp_path / "x.rrd", episodes, ["dqn"])
+    broken = dataclasses.replace(episodes[0], q_lower=np.full((3, 6), np.nan))
+    with pytest.raises(ValueError, match="non-finite"):
+        record_minatar(tmp_path / "x.rrd", [broken], ["dqn"])
+    assert not (tmp_path / "x.rrd").exists()
