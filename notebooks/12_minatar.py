@@ -194,7 +194,7 @@ with torch.no_grad():
     q = net(torch.as_tensor(frames, dtype=torch.float32)).double().numpy()
 rng = np.random.default_rng(0)
 loose_rows = []
-for eps in [e for e in SPEC.sweeps["pixels"]["eps"] if e > 0]:
+for eps in [e for e in SPEC.sweeps["pixels"]["eps"] if e > 0 and (mode != "smoke" or e == 0.01)]:
     corners = frames[:, None] + eps * rng.choice([-1.0, 1.0], size=(len(frames), 200,
                                                                      frames.shape[1]))
     with torch.no_grad():

@@ -47,7 +47,7 @@ def minatar_curves(summary: pd.DataFrame,
         ax.set_xlabel("CARRL eps (pixel units, L_inf)")
         ax.set_ylabel(panel.label)
         ax.set_title(f"({panel.letter}) {kind}", loc="left", fontsize=11)
-        if panel.column == 0:
+        if panel.col == 0:
             ax.legend(fontsize=8)
     return fig
 
