@@ -15,6 +15,7 @@ parts:
       - file: _generated/10_adversarial_agents
       - file: _generated/11_solution_certificate
       - file: _generated/12_adaptive_eps
+      - file: _generated/13_minatar
   - caption: Using the artefact
     chapters:
       - file: reproducing

@@ -202,6 +202,25 @@ CONFIGS: dict[str, TrainConfig] = {
             "not safety."
         ),
     ),
+    "minatar-breakout": TrainConfig(
+        name="minatar-breakout",
+        env="minatar-breakout",
+        stem=SHIPPED["minatar-breakout"].stem,
+        net_arch=(),  # the conv extractor and its 128 units: carrl.domains.minatar.agent
+        total_timesteps=250_000,
+        # The MinAtar paper's script, as carrl.domains.minatar.agent.PAPER_DQN; the network,
+        # optimizer, epsilon schedule and no clipping come from the domain's make_dqn.
+        dqn={"buffer_size": 100_000, "batch_size": 32, "learning_rate": 2.5e-4,
+             "learning_starts": 5_000, "train_freq": 1, "gradient_steps": 1,
+             "target_update_interval": 1_000, "gamma": 0.99},
+        notes=(
+            "Ours, beyond the paper: MinAtar Breakout (minatar 1.0.15, GPL-3.0, extra "
+            "carrl[minatar]; 6 actions, sticky 0.1, ramping) and the MinAtar paper's DQN: conv "
+            "4->16 3x3, ReLU, 1024->128, ReLU, 128->6 (CnnPolicy, MinAtarCNN, net_arch=[]), "
+            "centered RMSProp, no clipping, epsilon 1 for 5k frames then to 0.1 over 100k; 250k "
+            "frames (the paper: 5M), ~50 min on one CPU thread. No checkpoint selection."
+        ),
+    ),
 }
 
 
@@ -395,7 +414,9 @@ def build_model(config: TrainConfig, seed: int, env: VecEnv | None = None) -> DQ
     :param env: the training env (default ``make_train_env(config, seed)``).
     """
     env = make_train_env(config, seed) if env is None else env
-    model = DQN("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **config.dqn_kwargs())
+    make_dqn = get_domain(config.env).make_dqn  # a domain's own network (MinAtar's conv net)
+    model = DQN("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **config.dqn_kwargs()) \
+        if make_dqn is None else make_dqn(env, config.dqn_kwargs(), seed, config.total_timesteps)
     model.set_logger(Logger(folder=None, output_formats=[]))  # no /tmp/SB3-* folder, no files
     return model
 
