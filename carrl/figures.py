@@ -77,6 +77,8 @@ def table(frame: pd.DataFrame, labels: Mapping[str, str] | None = None,
         if pd.api.types.is_float_dtype(shown[column]):
             styler = styler.format(precision=per_column.get(str(column), default),
                                    subset=[column], na_rep="–")
+        elif shown[column].isna().any():  # a missing label or verdict: a dash, never "nan"
+            styler = styler.format(na_rep="–", subset=[column])
     if not index:
         return styler.hide(axis="index")
     for level, name in enumerate(shown.index.names):

@@ -117,6 +117,13 @@ def test_table_renames_rounds_and_hides_row_numbers():
         figures.table(frame, digits=-1)
 
 
+def test_table_shows_a_missing_label_as_a_dash_never_nan():
+    frame = pd.DataFrame({"metric": ["reward", "collided"], "verdict": ["helps", np.nan],
+                          "value": [0.5, np.nan]})
+    html = figures.table(frame).to_html()
+    assert ">nan<" not in html and html.count(">–<") == 2 and ">helps<" in html
+
+
 def test_table_digits_per_column():
     frame = pd.DataFrame({"eps": [0.05, 0.1], "collisions %": [12.3456, 7.0], "r": [0.98765, 1.0]})
     html = figures.table(frame, digits={"eps": 2, "collisions %": 1}).to_html()
