@@ -278,7 +278,7 @@ record = {
     "answer": answer,
     "collisions": collisions,
 }
-write_record(out_dir, "10_adversarial_agents", record)
+record_path = write_record(out_dir, "10_adversarial_agents", record)
 
 # %% [markdown]
 # Key numbers of this page, as the test suite checks them (JSON):
