@@ -36,6 +36,9 @@ from collections.abc import Callable  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
+
+# the same interleaved timing as the MLP benchmark (run as a script: benchmarks/ is on the path)
+from bench_bounds import CLOCKS, median_times  # noqa: E402
 from torch import nn  # noqa: E402
 
 from carrl.certify import TECHNIQUES, prepare  # noqa: E402
@@ -51,7 +54,6 @@ try:
 except ImportError as error:
     raise SystemExit(f"bench_minatar: {error}") from error
 
-CLOCKS = {"process": time.process_time, "wall": time.perf_counter}
 
 
 def frames(model, n: int) -> np.ndarray:
@@ -63,21 +65,6 @@ def frames(model, n: int) -> np.ndarray:
         actions, _ = model.predict(obs.reshape(-1, 4, 10, 10), deterministic=True)
         obs = batch.step(actions)[0]
     return np.concatenate(seen)[:n].astype(np.float64)
-
-
-def median_times(candidates: dict[str, Callable[[], object]], calls: int, rounds: int,
-                 clock: Callable[[], float]) -> dict[str, float]:
-    """Median seconds per call over ``rounds`` interleaved rounds of ``calls`` calls each."""
-    samples: dict[str, list[float]] = {name: [] for name in candidates}
-    for fn in candidates.values():  # warm-up
-        fn()
-    for _ in range(rounds):
-        for name, fn in candidates.items():
-            start = clock()
-            for _ in range(calls):
-                fn()
-            samples[name].append((clock() - start) / calls)
-    return {name: float(np.median(v)) for name, v in samples.items()}
 
 
 def speed_table(model, obs: np.ndarray, eps: float, calls: int, rounds: int,

@@ -15,13 +15,13 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+from stable_baselines3.common.vec_env import VecEnv
 
 from carrl.domains import Domain, register_domain, with_defaults
 from carrl.domains.highway.batched import HighwayBatch
 from carrl.domains.highway.env import ENV_ID, IDLE, N_ACTIONS, OBS_NAMES, SENSED_POSITIONS
+from carrl.domains.single_env import single_env_vec
 
 __all__ = ["DEFAULT_DURATION", "DOMAIN", "OPPONENT"]
 
@@ -54,15 +54,7 @@ def _make_batch(seeds: np.ndarray, episodes: np.ndarray,
 def _train_env(env_kwargs: Mapping[str, Any], n_envs: int, seed: int,
                single_env: bool) -> VecEnv:
     """``carrl/Highway-v0`` in SB3's ``DummyVecEnv`` (highway-env steps one env at a time)."""
-
-    def one() -> gym.Env:
-        env = gym.make(ENV_ID, **env_kwargs)
-        env.action_space.seed(seed)
-        return env
-
-    venv = DummyVecEnv([one])
-    venv.seed(seed)
-    return venv
+    return single_env_vec(ENV_ID, env_kwargs, seed)
 
 
 def _selection_batch(seed: int, episodes: int, env_kwargs: Mapping[str, Any]) -> HighwayBatch:

@@ -19,12 +19,12 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+from stable_baselines3.common.vec_env import VecEnv
 
 from carrl import ENV_IDS
 from carrl.domains import Domain, register_domain, with_defaults
+from carrl.domains.single_env import single_env_vec
 from carrl.threats.sensor import DirectSensor
 
 # MinAtar first: without the extra, every import of this package (and so loading the shipped
@@ -74,15 +74,7 @@ def _make_batch(seeds: np.ndarray, episodes: np.ndarray,
 def _train_env(env_kwargs: Mapping[str, Any], n_envs: int, seed: int,
                single_env: bool) -> VecEnv:
     """``carrl/MinAtar-Breakout-v0`` in SB3's ``DummyVecEnv`` (the paper trains on one env)."""
-
-    def one() -> gym.Env:
-        env = gym.make(ENV_ID, **env_kwargs)
-        env.action_space.seed(seed)
-        return env
-
-    venv = DummyVecEnv([one])
-    venv.seed(seed)
-    return venv
+    return single_env_vec(ENV_ID, env_kwargs, seed)
 
 
 def _selection_batch(seed: int, episodes: int, env_kwargs: Mapping[str, Any]) -> MinAtarBatch:
