@@ -55,7 +55,7 @@ from carrl.domains.highway.figures import highway_curves, highway_trajectories
 from carrl.domains.highway.recording import record_highway
 from carrl.domains.highway.rollouts import highway_rollout
 from carrl.experiments.results import RESULTS, load_results, regenerate_command, verify_results
-from carrl.experiments.stats import summarize
+from carrl.experiments.stats import interval_text, summarize
 from carrl.figures import save_figure, table
 from carrl.models import load_model
 from carrl.paper.claims import write_record
@@ -115,7 +115,7 @@ fig
 
 # %%
 def pct(row: pd.Series, m: str = "collided") -> str:
-    return f"{100 * row[f'{m}_mean']:.1f} [{100 * row[f'{m}_lo']:.1f}, {100 * row[f'{m}_hi']:.1f}]"
+    return interval_text(row[f"{m}_mean"], row[f"{m}_lo"], row[f"{m}_hi"], True, 1)
 
 
 point_rows, record_points = [], []

@@ -56,7 +56,7 @@ from carrl.domains.minatar.agent import PAPER_BREAKOUT_CURVE, RANDOM_SCORE
 from carrl.domains.minatar.figures import minatar_curves, training_curve
 from carrl.domains.minatar.recording import minatar_rollout, record_minatar
 from carrl.experiments.results import RESULTS, load_results, regenerate_command, verify_results
-from carrl.experiments.stats import summarize
+from carrl.experiments.stats import interval_text, summarize
 from carrl.figures import save_figure, table
 from carrl.models import load_model, shipped
 from carrl.paper.claims import write_record
@@ -145,7 +145,7 @@ fig
 
 # %%
 def interval(row: pd.Series, m: str = "reward") -> str:
-    return f"{row[f'{m}_mean']:.2f} [{row[f'{m}_lo']:.2f}, {row[f'{m}_hi']:.2f}]"
+    return interval_text(row[f"{m}_mean"], row[f"{m}_lo"], row[f"{m}_hi"], False, 2)
 
 
 point_rows, record_points = [], []

@@ -34,6 +34,7 @@ from carrl.domains.collision_avoidance.recording import (
 )
 from carrl.domains.highway.env import ACTIONS
 from carrl.domains.highway.rollouts import HighwayEpisode
+from carrl.domains.labels import check_labels
 from carrl.io import atomic_write
 
 __all__ = ["CAR_HALF_SIZE", "LANE_WIDTH", "record_highway"]
@@ -135,12 +136,7 @@ def record_highway(
     :param bounds: per episode, whether to log its lower bounds (see above).
     :param name: the recording id (default the file's stem).
     """
-    if len(episodes) == 0 or len(episodes) != len(labels):
-        raise ValueError(f"need one label per episode, got {len(episodes)} episodes and "
-                         f"{len(labels)} labels")
-    if len(set(labels)) != len(labels) or not all(
-            isinstance(x, str) and x.isidentifier() for x in labels):
-        raise ValueError(f"labels must be distinct identifiers, got {list(labels)}")
+    check_labels(episodes, labels)
     for episode in episodes:
         _check(episode)
     bounds = [bool(np.any(e.eps > 0)) for e in episodes] if bounds is None else list(bounds)

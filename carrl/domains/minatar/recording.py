@@ -27,6 +27,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from carrl.domains.labels import check_labels
 from carrl.experiments.episodes import as_policy, run_episodes
 from carrl.io import atomic_write
 from carrl.policy import CARRLPolicy
@@ -156,12 +157,7 @@ def record_minatar(path: str | os.PathLike[str], episodes: Sequence[MinAtarEpiso
     :param labels: one distinct identifier per episode.
     :param name: the recording id (default the file's stem).
     """
-    if len(episodes) == 0 or len(episodes) != len(labels):
-        raise ValueError(f"need one label per episode, got {len(episodes)} episodes and "
-                         f"{len(labels)} labels")
-    if len(set(labels)) != len(labels) or not all(
-            isinstance(x, str) and x.isidentifier() for x in labels):
-        raise ValueError(f"labels must be distinct identifiers, got {list(labels)}")
+    check_labels(episodes, labels)
     for episode in episodes:
         if not isinstance(episode, MinAtarEpisode):
             raise TypeError(f"expected a MinAtarEpisode, got {type(episode).__name__}")
