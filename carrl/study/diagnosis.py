@@ -28,7 +28,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import torch
 
@@ -45,8 +44,6 @@ from carrl.training.validation import NOISE_SIGMA
 __all__ = ["carrl_switches", "diagnose", "diagnosis_tolerances", "greedy_states",
            "input_gradients", "noisy_states", "nominal_states"]
 
-MAX_STEPS = 200  # the paper's CartPole episode cap
-
 
 def nominal_states(
     net: Any, seeds: Sequence[int] = VALIDATION_SEEDS, episodes_per_seed: int = 20
@@ -55,6 +52,7 @@ def nominal_states(
 
     Episode ``j`` of seed ``s`` starts from row ``j`` of ``default_rng(s).uniform(-0.05, 0.05,
     (episodes_per_seed, 4))``, as in ``carrl.experiments.sweep.sweep``; episodes end at 200 steps.
+    All episodes step at once (``CartPoleBatch``); the states come episode by episode.
     ``greedy_states`` also counts the near-tie decisions.
 
     :param net: the CartPole network (anything ``q_network`` accepts).
@@ -83,26 +81,13 @@ def greedy_states(
         raise ValueError(f"episodes_per_seed must be a positive int, got {episodes_per_seed!r}")
     if len(seeds) == 0:
         raise ValueError("seeds must not be empty")
-    greedy = CARRLPolicy(net, 0.0)
-    env = gym.make("CartPole-v1", max_episode_steps=MAX_STEPS)
-    states, ties = [], 0
-    try:
-        for seed in seeds:
-            inits = np.random.default_rng(int(seed)).uniform(-0.05, 0.05, (episodes_per_seed, 4))
-            for init in inits:
-                env.reset(seed=0)
-                env.unwrapped.state = init.copy()
-                obs = init.astype(np.float32)
-                done = False
-                while not done:
-                    states.append(obs)
-                    decision = greedy.decide(obs[None])
-                    ties += int(decision.near_tie[0])
-                    obs, _, terminated, truncated, _ = env.step(int(decision.actions[0]))
-                    done = terminated or truncated
-    finally:
-        env.close()
-    return np.asarray(states, dtype=np.float32), ties
+    episodes = np.arange(int(episodes_per_seed))
+    env = CartPoleBatch(np.concatenate([initial_states(int(s), episodes) for s in seeds]))
+    result = run_episodes(env, CARRLPolicy(net, 0.0), record=True)
+    record = result.record
+    # episode by episode, each in its step order: (T, N, 4) -> (N, T, 4), active steps only
+    states = record.true_obs.transpose(1, 0, 2)[record.active.T]
+    return np.asarray(states, dtype=np.float32), int(result.near_ties.sum())
 
 
 def noisy_states(

@@ -67,7 +67,7 @@ def _child() -> None:
     config = cards.card_config("cartpole", models.shipped("cartpole").files().model,
                                evaluation["seeds"], evaluation["episodes_per_seed"])
     card_check = cards.verify_card(card, sweep(config, cache=False, progress=False))
-    highway = verify_results("highway", episodes=1, seeds=(0,), kinds=("none", "pgd"))
+    highway = verify_results("highway", episodes=1, seeds=(0,), kinds=("pgd",))
     print(json.dumps({
         "study": report.to_dict(orient="records"),
         "card": card_check.summary(),

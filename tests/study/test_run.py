@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import copy
 import json
 from dataclasses import replace
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pandas as pd
 import pytest
@@ -16,7 +18,7 @@ from torch import nn
 
 from carrl.io import sha256_file
 from carrl.study import run as S
-from carrl.study.diagnosis import diagnose, input_gradients, nominal_states
+from carrl.study.diagnosis import diagnose, greedy_states, input_gradients, nominal_states
 from carrl.study.distribution import (
     distribution_summary,
     median_recovery,
@@ -150,6 +152,28 @@ def test_nominal_states_start_from_the_sweep_initial_states() -> None:
     assert 3 <= len(states) <= 600
     with pytest.raises(ValueError, match="episodes_per_seed"):
         nominal_states(net, episodes_per_seed=0)
+
+
+def test_greedy_states_are_gymnasiums_cartpole_played_step_by_step() -> None:
+    """The batched play visits what gymnasium's own CartPole-v1 visits, episode by episode."""
+    net = _tiny_net(3)
+    states, ties = greedy_states(net, seeds=(100, 101), episodes_per_seed=3)
+    double = copy.deepcopy(net).double()
+    env = gym.make("CartPole-v1", max_episode_steps=200)
+    expected = []
+    for seed in (100, 101):
+        for init in np.random.default_rng(seed).uniform(-0.05, 0.05, (3, 4)):
+            env.reset(seed=0)
+            env.unwrapped.state = init.copy()
+            obs, done = init.astype(np.float32), False
+            while not done:
+                expected.append(obs)
+                with torch.no_grad():
+                    action = int(double(torch.as_tensor(obs, dtype=torch.float64)).argmax())
+                obs, _, terminated, truncated, _ = env.step(action)
+                done = terminated or truncated
+    assert ties == 0
+    np.testing.assert_array_equal(states, np.asarray(expected, dtype=np.float32))
 
 
 EPS = (0.005, 0.01, 0.02, 0.05, 0.1)
