@@ -117,12 +117,15 @@ if weights_digest(load_model("cartpole")) != results.network_record(SHIPPED)["we
                      "--to carrl/data/models --force` and `carrl card cartpole --ship`")
 if config.seed != SHIPPED:
     raise ValueError(f"CONFIGS['cartpole'].seed is {config.seed}, the selection says {SHIPPED}")
-table_check = check_table(results)
-rows_checked = table_check.rows
 scalar_all = per_network(results.table, "scalar", PAPER_EPS)
 by_recovery = scalar_all.dropna(subset=["recovery_paper"]).sort_values("recovery_paper")
 others = [int(by_recovery["seed"].iloc[-1]), int(by_recovery["seed"].iloc[0])]
 others = [s for s in dict.fromkeys(others) if s != SHIPPED]
+# the table's rows recomputed from the shipped episodes: all of them (smoke: the shipped
+# network's and the first other's; the unit tests recompute all)
+table_seeds = [SHIPPED, others[0]] if mode == "smoke" else None
+table_check = check_table(results, table_seeds)
+rows_checked = table_check.rows
 LIVE = {  # (evaluation seeds, episodes per seed) of the shipped network, then of the others
     "smoke": (((0,), 3), ((0,), 2)),
     "quick": (((0, 1), 20), ((0,), 10)),
@@ -138,7 +141,8 @@ display(table(verification, {
     "tie_divergent": "tie-divergent episodes", "differ": "mismatches",
     "diagnosis": "diagnosis recomputed"}).format("{:.1e}", subset=["largest relative difference"]))
 display(Markdown(
-    f"All {rows_checked} rows of the table ({table_check.values:,} values) recomputed from the "
+    ("All " if table_seeds is None else f"For networks {table_seeds}: ")
+    + f"{rows_checked} rows of the table ({table_check.values:,} values) recomputed from the "
     f"shipped episodes, and {int(verification['episodes'].sum())} episodes rerun live: rewards "
     f"exactly equal, floats within their rounding (largest relative difference "
     f"{max(table_check.max_rel_diff, verification['max_rel_diff'].max()):.1e}), "

@@ -42,6 +42,7 @@ __all__ = [
     "ShippedResults",
     "StaleResultsError",
     "Verification",
+    "compare_shipped",
     "load_results",
     "regenerate_command",
     "ship_results",
@@ -86,6 +87,12 @@ class ShippedResults:
                                **kwargs)
             for label, kwargs in self.sweeps.items()
         }
+
+    @property
+    def domain(self) -> str:
+        """The domain its sweeps play (one per table)."""
+        (domain,) = {kwargs["domain"] for kwargs in self.sweeps.values()}
+        return domain
 
     @property
     def parquet(self) -> Path:
@@ -322,11 +329,22 @@ def verify_results(name: str, *, episodes: int = 1, seeds: Sequence[int] | None 
                    for label, c in configs.items()
                    if any(p[0] in kinds for p in c.perturbations)}
     fresh = _rows(configs, n_jobs=n_jobs, cache=False)
-    domain = next(iter(configs.values())).domain
-    comparison = compare_rows(f"the shipped {name!r} rows", rows, fresh, KEY_COLUMNS,
-                              row_tolerances(domain, int(fresh["steps"].max())))
+    return Verification(fresh, compare_shipped(name, rows, fresh))
+
+
+def compare_shipped(name: str, shipped_rows: pd.DataFrame, fresh: pd.DataFrame) -> Comparison:
+    """``verify_results``' comparison of recomputed rows ``fresh`` with ``shipped_rows``.
+
+    Every fresh row must be in the shipped table; ``StaleResultsError`` on any real difference.
+
+    :param name: the table (``RESULTS``).
+    :param shipped_rows: the shipped rows (or edited ones, to see the check fail).
+    :param fresh: rows recomputed live (``Verification.rows``).
+    """
+    comparison = compare_rows(f"the shipped {name!r} rows", shipped_rows, fresh, KEY_COLUMNS,
+                              row_tolerances(_spec(name).domain, int(fresh["steps"].max())))
     if not comparison.ok:
         raise _stale(name, f"{len(comparison.mismatches)} values of the {len(fresh)} recomputed "
                            f"rows differ from the shipped ones beyond rounding "
                            f"({comparison.message()})")
-    return Verification(fresh, comparison)
+    return comparison

@@ -167,19 +167,29 @@ def load_study(folder: str | os.PathLike[str] = STUDY_DATA) -> StudyResults:
 TABLE_KEYS = ("seed", "perturbation", "eps_kind", "eps")
 
 
-def check_table(results: StudyResults) -> Comparison:
-    """Recompute the whole per-network table from the shipped episodes and records.
+def check_table(results: StudyResults, seeds: Sequence[int] | None = None) -> Comparison:
+    """Recompute the per-network table (or the rows of networks ``seeds``) from the shipped
+    episodes and records.
 
     Returns the ``Comparison`` (``TABLE_TOLERANCE`` for the floats); ``StudyResultsMismatch``
     names the differing cells.
 
     :param results: the loaded study files.
+    :param seeds: the networks whose rows are recomputed (default all; each row depends only
+        on its own network's episodes and record).
     """
     records = {int(seed): rec for seed, rec in results.record["networks"].items()}
+    episodes, table = results.episodes, results.table
+    if seeds is not None:
+        unknown = sorted(set(int(s) for s in seeds) - set(records))
+        if not len(seeds) or unknown:
+            raise ValueError(f"seeds must be some of the study's networks {sorted(records)}, "
+                             f"got {list(seeds)}")
+        episodes = episodes[episodes["seed"].isin(seeds)]
+        table = table[table["seed"].isin(seeds)].reset_index(drop=True)
     selection = results.record.get("selection") or {}
-    recomputed = results_table(results.episodes, records, results.validation,
+    recomputed = results_table(episodes, records, results.validation,
                                float(selection.get("threshold", 195.0)), results.selected_seed)
-    table = results.table
     comparison = Comparison("table")
     if list(table.columns) != list(recomputed.columns) or len(table) != len(recomputed):
         comparison.mismatches.append(

@@ -11,13 +11,11 @@ import subprocess
 import sys
 from pathlib import Path
 
-import joblib
 import numpy as np
 import pandas as pd
 import pytest
 import rerun.chunk as rrc
 import torch
-from dask.distributed import Client, LocalCluster
 
 from carrl.certify import prepare, q_bounds
 from carrl.certify.ball import Ball
@@ -191,18 +189,14 @@ def _small_config() -> SweepConfig:
 
 
 @pytest.mark.slow
-def test_two_processes_and_dask_give_identical_rows() -> None:
+def test_one_and_two_processes_give_identical_highway_rows() -> None:
+    """(The Dask backend is tested on collision avoidance, tests/experiments/test_sweep.py.)"""
     cfg = _small_config()
     one = sweep(cfg, cache=False, progress=False)
     assert len(one) == 2 * 2 * 2 * 2 and set(one.opponent) == {"idm"}
     assert one["speed"].between(15, 45).all() and (one["steps"] <= 3).all()
     two = sweep(cfg, cache=False, progress=False, n_jobs=2)
     pd.testing.assert_frame_equal(one, two)
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                      dashboard_address=None) as cluster, Client(cluster):
-        with joblib.parallel_config(backend="dask"):
-            distributed = sweep(cfg, cache=False, progress=False, n_jobs=2)
-    pd.testing.assert_frame_equal(one, distributed)
 
 
 # --- the shipped rows and their verification ---------------------------------------------------
@@ -224,15 +218,15 @@ def test_shipped_rows_describe_the_grid(shipped_rows) -> None:
 
 @pytest.mark.slow
 def test_verification_passes_and_catches_a_tampered_row(shipped_rows) -> None:
-    """The first episode of seed 0 at every point without and with PGD (the attack's rows are
-    recomputed too), by carrl.experiments.compare's rule; a reward edited by 1e-9 relative (far
-    above
-    float64 rounding, far below any real change) fails, as does a missing row."""
+    """The first episode of seed 0 at every point without perturbation, by
+    carrl.experiments.compare's rule (the PGD rows are verified by the highway page's smoke run
+    and the emulated other machine); a reward edited by 1e-9 relative (far above float64
+    rounding, far below any real change) fails, as does a missing row."""
     rows, _ = shipped_rows
-    verified = R.verify_results("highway", episodes=1, seeds=(0,), kinds=("none", "pgd"),
+    verified = R.verify_results("highway", episodes=1, seeds=(0,), kinds=("none",),
                                 shipped_rows=rows)
     fresh, comparison = verified.rows, verified.comparison
-    kinds = {"none", "pgd"}
+    kinds = {"none"}
     expected = sum(len(s["eps"]) * sum(1 for k in s["perturbations"] if k in kinds)
                    for s in R.RESULTS["highway"].sweeps.values())
     assert len(fresh) == comparison.rows == expected and set(fresh["perturbation"]) == kinds
@@ -245,14 +239,12 @@ def test_verification_passes_and_catches_a_tampered_row(shipped_rows) -> None:
     assert hit.sum() == 1
     tampered.loc[hit, "reward"] *= 1 + 1e-9
     with pytest.raises(R.StaleResultsError, match="carrl results highway --regenerate"):
-        R.verify_results("highway", episodes=1, seeds=(0,), kinds=("none",),
-                         shipped_rows=tampered)
+        R.compare_shipped("highway", tampered, fresh)  # verify_results' comparison
     with pytest.raises(ValueError, match="seeds .* not \\[9\\]"):
         R.verify_results("highway", seeds=(9,), shipped_rows=rows)
     missing = rows.drop(index=rows.index[hit.to_numpy()])
     with pytest.raises(R.StaleResultsError, match="not in the shipped table"):
-        R.verify_results("highway", episodes=1, seeds=(0,), kinds=("none",),
-                         shipped_rows=missing)
+        R.compare_shipped("highway", missing, fresh)
     with pytest.raises(ValueError, match="kinds"):
         R.verify_results("highway", kinds=("gauss",), shipped_rows=rows)
 

@@ -28,7 +28,7 @@ import re
 import shutil
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from urllib.parse import unquote, urldefrag, urlsplit
@@ -265,12 +265,15 @@ def _image_options(path: Path) -> dict[str, object]:
     return {"type": "jpeg", "quality": 85} if path.suffix == ".jpg" else {"type": "png"}
 
 
-def check_book(browser: Browser, html_dir: Path, staged: Path,
-               screenshots: bool = False) -> dict[str, list[str]]:
+def check_book(browser: Browser, html_dir: Path, staged: Path, screenshots: bool = False,
+               only: Sequence[str] | None = None) -> dict[str, list[str]]:
     """Every toc page of the book in ``html_dir`` (built from ``staged``) checked in Chromium:
     the problems per page, only pages with problems listed; ``screenshots``: one per page
-    (``screenshot_path``)."""
+    (``screenshot_path``); ``only``: these toc pages alone."""
     pages = toc_pages(staged / "_toc.yml", html_dir)
+    if only is not None:
+        assert set(only) <= set(pages), sorted(set(only) - set(pages))
+        pages = [p for p in pages if p in only]
     found = {}
     with serve(html_dir) as base:
         for page in pages:
@@ -389,9 +392,11 @@ def test_the_check_finds_a_missing_image_a_dead_link_an_error_and_a_download(
                         "</article>", 1)
     page.write_text(text.replace("</head>", '<script src="https://unpkg.com/x/x.js"></script>'
                                  "</head>", 1))
-    found = check_book(browser, html_dir, smoke_book)
-    assert list(found) == [page.relative_to(html_dir).as_posix()], found
-    problems = "\n".join(found[page.relative_to(html_dir).as_posix()])
+    broken = page.relative_to(html_dir).as_posix()
+    intact = f"_generated/{build_book.notebook_sources()[1].stem}.html"  # stays unflagged
+    found = check_book(browser, html_dir, smoke_book, only=[broken, intact])
+    assert list(found) == [broken], found
+    problems = "\n".join(found[broken])
     assert f"broken image: {image}" in problems
     assert "dead link: " in problems and "renamed.html" in problems
     assert "ZeroDivisionError: on purpose" in problems

@@ -198,6 +198,10 @@ def test_the_shipped_results_are_what_the_code_computes() -> None:
     table = check_table(results)
     assert table.ok and table.rows == len(results.table) and table.values > 10 * table.rows
     seed = results.selected_seed
+    one = check_table(results, [seed])  # one network's rows, as the page's smoke run checks
+    assert one.ok and one.rows == (results.table["seed"] == seed).sum() < table.rows
+    with pytest.raises(ValueError, match="seeds must be some of the study's networks"):
+        check_table(results, [99])
     assert get_config("cartpole").seed == seed
     report = replay(results, [seed, 0], eval_seeds=(1,), episodes=4)
     assert report["differ"].eq(0).all() and report["tie_divergent"].eq(0).all()
