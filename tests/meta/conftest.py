@@ -58,7 +58,9 @@ def smoke_book(smoke_notebook: Callable[[Path], Path],
     """The book built (``jupyter-book build``, warnings as errors) from the smoke pages of every
     notebook: its staged sources, the HTML in ``_build/html``."""
     out = tmp_path_factory.mktemp("smoke-book")
-    for source in build_book.notebook_sources():
+    # Last page first: the notebook tests run the pages first to last, so a worker building the
+    # book meets the other worker's pages (and waits on their locks) only once, in the middle.
+    for source in reversed(build_book.notebook_sources()):
         shutil.copytree(smoke_notebook(source), out, dirs_exist_ok=True,
                         ignore=shutil.ignore_patterns(".*"))
     assert build_book.missing_pages(out) == []
