@@ -406,17 +406,21 @@ class TrainResult:
     steps_per_s: float
 
 
-def build_model(config: TrainConfig, seed: int, env: VecEnv | None = None) -> DQN:
+def build_model(config: TrainConfig, seed: int, env: VecEnv | None = None,
+                total_timesteps: int | None = None) -> DQN:
     """Create the untrained SB3 ``DQN`` of ``config`` (CPU, seeded, SB3 logging silenced).
 
     :param config: the training config.
     :param seed: the model's seed.
     :param env: the training env (default ``make_train_env(config, seed)``).
+    :param total_timesteps: the steps ``learn`` will be given (default the config's); a domain's
+        own schedule in frames (MinAtar's epsilon) is set from it.
     """
     env = make_train_env(config, seed) if env is None else env
+    total = config.total_timesteps if total_timesteps is None else total_timesteps
     make_dqn = get_domain(config.env).make_dqn  # a domain's own network (MinAtar's conv net)
     model = DQN("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **config.dqn_kwargs()) \
-        if make_dqn is None else make_dqn(env, config.dqn_kwargs(), seed, config.total_timesteps)
+        if make_dqn is None else make_dqn(env, config.dqn_kwargs(), seed, total)
     model.set_logger(Logger(folder=None, output_formats=[]))  # no /tmp/SB3-* folder, no files
     return model
 
@@ -540,7 +544,7 @@ def train(
 
     env = make_train_env(config, seed)
     try:
-        model = build_model(config, seed, env)
+        model = build_model(config, seed, env, total)
         log = EpisodeLog(path=paths.log)
         callbacks: list[BaseCallback] = [log]
         if progress_bar:

@@ -178,6 +178,10 @@ def test_the_training_config_builds_the_shipped_network(model) -> None:
     fresh = build_model(small, seed=0)
     assert isinstance(fresh.q_net.features_extractor, MinAtarCNN)
     assert isinstance(fresh.exploration_schedule, PaperEpsilon) and fresh.max_grad_norm == np.inf
+    assert fresh.exploration_schedule.total_frames == config.total_timesteps
+    # a shorter run (carrl train --steps) anneals over its own frames, not the config's
+    short = build_model(small, seed=0, total_timesteps=20_000).exploration_schedule
+    assert short.total_frames == 20_000 and np.isclose(short(1 - 15_000 / 20_000), 0.91)
     shapes = {k: v.shape for k, v in model.policy.state_dict().items()}
     assert {k: v.shape for k, v in fresh.policy.state_dict().items()} == shapes
     schedule = PaperEpsilon(250_000)
