@@ -96,7 +96,7 @@ def test_every_card_number_is_recomputed(name: str) -> None:
 
     The highway card's episodes (eps 0, no noise and 4 m of noise, 10 per seed) are the first
     episodes of the shipped highway rows' iso sweep, whose live recomputation
-    (tests/test_highway_eval.py) verifies them: the card is recomputed from those rows, which
+    (tests/experiments/test_results.py) verifies them: the card is recomputed from those rows, which
     saves highway-env's 100 slow episodes here."""
     if name == "minatar-breakout":
         pytest.importorskip("minatar", reason="pip install carrl[minatar]")
