@@ -53,7 +53,7 @@ class Relaxation:
 FAST_LIN = Relaxation("fast-lin", "Fast-Lin", lambda lower, upper, D: D, shares_lines=True)
 """The paper's relaxation: both lines have the chord's slope ``u / (u - l)``."""
 CROWN = Relaxation("crown", "CROWN",
-                   lambda lower, upper, D: (upper + lower > 0).astype(D.dtype))
+                   lambda lower, upper, D: (upper > -lower).astype(D.dtype))
 """Ours: the lower slope 1 if ``u > -l`` else 0 (also 1 on active and 0 on inactive neurons)."""
 RELAXATIONS = {r.name: r for r in (FAST_LIN, CROWN)}
 """The relaxations by name."""
@@ -224,6 +224,9 @@ def _substitute(rows: _Rows, r: _Relu, nxt: np.ndarray, nxt_const: np.ndarray) -
     ``upper_const`` (Fast-Lin, where ``alpha = D``), the upper bound of the same rows shares
     ``A^(j)`` and takes the intercept where the coefficient is > 0: ``-c+ (D l)``.
     """
+    if len(r.D) == 1:
+        _substitute_one(rows, r, nxt, nxt_const)
+        return
     d_l = r.D * r.l_neg  # D l: the upper line's intercept is -D l (>= 0)
     if nxt.shape[-1] < rows.c.shape[-2] and len(d_l) >= LARGE_BATCH:
         _substitute_into_narrow(rows, r, nxt, nxt_const, d_l)
@@ -253,6 +256,31 @@ def _substitute(rows: _Rows, r: _Relu, nxt: np.ndarray, nxt_const: np.ndarray) -
         rows.c = A @ nxt
 
 
+def _substitute_one(rows: _Rows, r: _Relu, nxt: np.ndarray, nxt_const: np.ndarray) -> None:
+    """``_substitute`` for one ball in 2-D arrays: fewer and cheaper numpy calls.
+
+    At batch 1 each numpy call costs microseconds and broadcasting over a ``(1, R, n)`` array
+    costs two to four times a 2-D one; the CARRL policy bounds one observation per step. The
+    arithmetic is that of ``_substitute`` on rows of its own (``A^(j)`` formed, then ``A^(j)
+    b^(j)`` and ``A^(j) W^(j)``), also where ``c`` is the fixed rows: the same roundings per term
+    (``carrl.certify.kernel.rounding_margin``).
+    """
+    owned = rows.c.ndim == 3
+    c = rows.c.reshape(rows.c.shape[-2:])  # (R, n): the fixed rows or this ball's
+    alpha, D, const = r.alpha[0], r.D[0], nxt_const.reshape(-1)
+    d_l = D * r.l_neg[0]  # D l: the upper line's intercept is -D l (>= 0)
+    neg = _negative_part(c) if rows.neg is None or owned else rows.neg  # c-
+    h = neg @ d_l  # c- (D l) = A^(j) H^(j) of the lower bound
+    if rows.upper_const is not None:  # c+ (D l) = c (D l) - c- (D l)
+        rows.upper_const = rows.upper_const - (c @ d_l - h)
+    rows.lower_const = rows.lower_const - h
+    A = c * alpha  # A^(j) = c alpha + c- (D - alpha)
+    if r.gap is not None:
+        A += neg * r.gap[0]
+    rows.add(A @ const)  # A^(j) (b^(j) - H^(j)): the H part is done above
+    rows.c = (A @ nxt)[None]
+
+
 def _substitute_into_narrow(
     rows: _Rows, r: _Relu, nxt: np.ndarray, nxt_const: np.ndarray, d_l: np.ndarray
 ) -> None:
@@ -265,16 +293,19 @@ def _substitute_into_narrow(
     """
     c = rows.c
     batch, (n_j, width) = len(d_l), nxt.shape
-    right = np.empty((batch, width + 1, n_j), dtype=d_l.dtype)  # [nxt | nxt_const], as rows
-    right[:, :width] = nxt.T
-    right[:, width] = nxt_const
-    lines = right * r.alpha[:, None, :]
-    if rows.upper_const is not None:  # Fast-Lin: c (D l) too, for c+ (D l) = c (D l) - c- (D l)
-        lines = np.concatenate([lines, d_l[:, None, :]], axis=1)
+    # the right sides, as rows: alpha [nxt | nxt_const] (Fast-Lin: and D l, for c+ (D l) = c (D l)
+    # - c- (D l)), then (D - alpha) [nxt | nxt_const] (CROWN) and D l, made in place in one array
+    n_lines = width + 1 + (rows.upper_const is not None)
+    right = np.empty((batch, n_lines + (0 if r.gap is None else width + 1) + 1, n_j), d_l.dtype)
+    for start, slope in ((0, r.alpha), (n_lines, r.gap)):
+        if slope is not None:
+            np.multiply(nxt.T, slope[:, None, :], out=right[:, start:start + width])
+            np.multiply(nxt_const, slope, out=right[:, start + width])
+    right[:, -1] = d_l
+    if rows.upper_const is not None:
+        right[:, width + 1] = d_l
+    lines, neg_right = right[:, :n_lines], right[:, n_lines:]
     out = _rows_times(c, lines)  # c alpha [nxt | nxt_const | D l]
-    neg_right = d_l[:, None, :]
-    if r.gap is not None:
-        neg_right = np.concatenate([right * r.gap[:, None, :], neg_right], axis=1)
     if c.ndim == 2 and rows.neg is not None:
         neg = rows.neg
     else:  # c-, in place where c is ours
