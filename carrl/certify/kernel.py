@@ -123,7 +123,7 @@ def rounding_margin(net: PreparedNet, ball: Ball, dtype: Any = None) -> np.ndarr
     dtype = net.W[1].dtype if dtype is None else dtype
     factor = net.derived(("rounding margin", dtype), lambda: (net.depth + 1) * gamma(
         sum(fan_in + 3 for fan_in in net.fan_ins), dtype))
-    return factor * net.magnitude(ball.center, ball.eps).max(axis=1)
+    return factor * np.maximum.reduce(net.magnitude(ball.center, ball.eps), axis=1)
 
 
 def _outward(lower: np.ndarray, upper: np.ndarray,

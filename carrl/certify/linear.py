@@ -101,7 +101,8 @@ def _relax(lower: np.ndarray, upper: np.ndarray, relaxation: Relaxation, k: int)
     u_pos = _positive_part(upper)
     l_neg = _negative_part(lower)
     width = u_pos - l_neg
-    if not width.max() < math.inf:  # also False for NaN
+    # also False for NaN; the ufunc's reduce costs a microsecond less than the method at batch 1
+    if not np.maximum.reduce(width, axis=None) < math.inf:
         raise ValueError(
             f"the bounds of layer {k} overflowed to inf or NaN in {width.dtype.name}: eps is too "
             "large for this network (the ReLU lines would be unsound)"
@@ -209,7 +210,10 @@ def _substitute_fixed(rows: _Rows, r: _Relu, fixed: _FixedRows, flat_K: np.ndarr
         rows.upper_const = rows.upper_const + (a_b - d_l @ fixed.pos_T)  # - c+ (D l)
     else:
         X = np.concatenate([r.alpha, r.D], axis=1)
-        lines = np.concatenate([r.alpha * nxt_const, r.D * (nxt_const - r.l_neg)], axis=1)
+        lines, n = np.empty_like(X), r.D.shape[1]  # [alpha b | D (b - l)], made in place
+        np.multiply(r.alpha, nxt_const, out=lines[:, :n])
+        np.subtract(nxt_const, r.l_neg, out=lines[:, n:])
+        np.multiply(r.D, lines[:, n:], out=lines[:, n:])
         rows.lower_const = rows.lower_const + lines @ fixed.signs_T
     rows.c = (X @ flat_K).reshape(len(X), R, -1)
 
