@@ -54,7 +54,10 @@ FAST_LIN = Relaxation("fast-lin", "Fast-Lin", lambda lower, upper, D: D, shares_
 """The paper's relaxation: both lines have the chord's slope ``u / (u - l)``."""
 CROWN = Relaxation("crown", "CROWN",
                    lambda lower, upper, D: (upper > -lower).astype(D.dtype))
-"""Ours: the lower slope 1 if ``u > -l`` else 0 (also 1 on active and 0 on inactive neurons)."""
+"""Ours: the lower slope 1 if ``u > -l`` else 0 (also 1 on active and 0 on inactive neurons).
+
+``u > -l`` is ``u + l > 0`` exactly (a rounded sum has the exact sum's sign), in one call fewer.
+"""
 RELAXATIONS = {r.name: r for r in (FAST_LIN, CROWN)}
 """The relaxations by name."""
 
