@@ -9,10 +9,7 @@ Training never overwrites the shipped models unless asked to: by default a run g
 folder under the per-user cache (``carrl.io.cache_dir("runs")``); ``ship=True`` writes into the
 package data instead (``carrl.models.MODELS_DIR``), after which the model card must be rewritten
 (``carrl card NAME --ship``) before the shipped name loads again. ``carrl train`` is the command
-line.
-
-SB3's own logger is replaced by an empty one, so no TensorBoard files and no ``/tmp/SB3-*``
-folders are written.
+line. SB3's logger is replaced by an empty one: no TensorBoard files, no ``/tmp/SB3-*`` folders.
 """
 
 from __future__ import annotations
@@ -271,9 +268,8 @@ class EpisodeLog(BaseCallback):
         "exploration_rate",
     )
 
-    def __init__(
-        self, window: int = 100, path: Path | None = None, flush_every: int = 1_000
-    ) -> None:
+    def __init__(self, window: int = 100, path: Path | None = None,
+                 flush_every: int = 1_000) -> None:
         super().__init__()
         self.path, self.flush_every = path, flush_every  # periodic CSV rewrite, to watch a run
         self.rows: list[dict[str, Any]] = []
