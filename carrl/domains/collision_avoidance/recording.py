@@ -37,6 +37,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from carrl.domains.collision_avoidance.dynamics import ACTIONS, OTHER_POSITION, ego_frame
+from carrl.domains.recording import send_q_series
 from carrl.figures import AGENT_COLORS
 from carrl.io import atomic_write
 
@@ -205,12 +206,7 @@ def record_episode(
             decisions,
             rr.LineStrips2D.columns(strips=list(boxes), colors=np.tile(_BOX_COLOR, (steps, 1))),
         )
-    for k, series in enumerate(ACTION_SERIES):
-        rec.send_columns(f"q/{series}", decisions, rr.Scalars.columns(scalars=q_values[:, k]))
-        if q_lower is not None:
-            rec.send_columns(
-                f"q_lower/{series}", decisions, rr.Scalars.columns(scalars=q_lower[:, k])
-            )
+    send_q_series(rec, "", decisions, ACTION_SERIES, q_values, q_lower)
     rec.send_columns("decision/action", decisions, rr.Scalars.columns(scalars=actions_f))
     if certificate is not None:
         rec.send_columns("decision/certificate", decisions,

@@ -34,7 +34,7 @@ from carrl.domains.collision_avoidance.recording import (
 )
 from carrl.domains.highway.env import ACTIONS
 from carrl.domains.highway.rollouts import HighwayEpisode
-from carrl.domains.labels import check_labels
+from carrl.domains.recording import check_labels, send_q_series
 from carrl.io import atomic_write
 
 __all__ = ["CAR_HALF_SIZE", "LANE_WIDTH", "record_highway"]
@@ -99,12 +99,8 @@ def _log_episode(rec: rr.RecordingStream, prefix: str, episode: HighwayEpisode,
         rec.send_columns(f"{prefix}/world/eps_boxes", decisions, rr.Boxes2D.columns(
             centers=sensed, half_sizes=episode.eps[present],
             colors=np.tile(_BOX_COLOR, (len(sensed), 1))).partition(counts))
-    for k, action in enumerate(ACTIONS):
-        rec.send_columns(f"{prefix}/q/{action}", decisions,
-                         rr.Scalars.columns(scalars=episode.q_values[:, k]))
-        if bounds:
-            rec.send_columns(f"{prefix}/q_lower/{action}", decisions,
-                             rr.Scalars.columns(scalars=episode.q_lower[:, k]))
+    send_q_series(rec, f"{prefix}/", decisions, ACTIONS, episode.q_values,
+                  episode.q_lower if bounds else None)
     rec.send_columns(f"{prefix}/decision/action", decisions,
                      rr.Scalars.columns(scalars=episode.actions.astype(np.float64)))
     for t, action in enumerate(episode.actions[:steps]):  # the index above, by its name

@@ -27,7 +27,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from carrl.domains.labels import check_labels
+from carrl.domains.recording import check_labels, send_q_series
 from carrl.experiments.episodes import as_policy, run_episodes
 from carrl.io import atomic_write
 from carrl.policy import CARRLPolicy
@@ -134,12 +134,8 @@ def _log_episode(rec: rr.RecordingStream, prefix: str, episode: MinAtarEpisode,
         rec.log(f"{prefix}/decision/action_name",
                 rr.TextLog(ACTION_NAMES[int(episode.actions[t])]))
     decisions = [rr.TimeColumn("step", sequence=np.arange(episode.steps))]
-    for k, action in enumerate(ACTION_NAMES):
-        rec.send_columns(f"{prefix}/q/{action}", decisions,
-                         rr.Scalars.columns(scalars=episode.q_values[:, k]))
-        if bounds:
-            rec.send_columns(f"{prefix}/q_lower/{action}", decisions,
-                             rr.Scalars.columns(scalars=episode.q_lower[:, k]))
+    send_q_series(rec, f"{prefix}/", decisions, ACTION_NAMES, episode.q_values,
+                  episode.q_lower if bounds else None)
     rec.set_time("step", sequence=episode.steps)
     rec.log(f"{prefix}/decision/outcome",
             rr.TextLog(f"{episode.outcome} after {episode.steps} frames, score "
