@@ -55,7 +55,7 @@ from carrl.domains.highway.figures import highway_curves, highway_trajectories
 from carrl.domains.highway.recording import record_highway
 from carrl.domains.highway.rollouts import highway_rollout
 from carrl.experiments.results import RESULTS, load_results, regenerate_command, verify_results
-from carrl.experiments.stats import interval_text, summarize
+from carrl.experiments.stats import interval_text, nominal_and_best, summarize
 from carrl.figures import save_figure, table
 from carrl.models import load_model
 from carrl.paper.claims import write_record
@@ -119,10 +119,7 @@ def pct(row: pd.Series, m: str = "collided") -> str:
 
 
 point_rows, record_points = [], []
-for (kind, magnitude), point in iso.groupby(["perturbation", "magnitude"], sort=False):
-    dqn = point[point["eps"] == 0].iloc[0]
-    best = point[point["eps"] > 0].sort_values(["collided_mean", "eps"]).iloc[0]
-    lower = bool(best["collided_hi"] < dqn["collided_lo"])
+for kind, magnitude, dqn, best, lower in nominal_and_best(iso, "collided", False):
     point_rows.append({
         "perturbation": kind, "magnitude (m)": magnitude, "DQN crashes % [95 % CI]": pct(dqn),
         "best ε (m)": best["eps"], "CARRL crashes % [95 % CI]": pct(best),

@@ -56,7 +56,7 @@ from carrl.domains.minatar.agent import PAPER_BREAKOUT_CURVE, RANDOM_SCORE
 from carrl.domains.minatar.figures import minatar_curves, training_curve
 from carrl.domains.minatar.recording import minatar_rollout, record_minatar
 from carrl.experiments.results import RESULTS, load_results, regenerate_command, verify_results
-from carrl.experiments.stats import interval_text, summarize
+from carrl.experiments.stats import interval_text, nominal_and_best, summarize
 from carrl.figures import save_figure, table
 from carrl.models import load_model, shipped
 from carrl.paper.claims import write_record
@@ -149,11 +149,7 @@ def interval(row: pd.Series, m: str = "reward") -> str:
 
 
 point_rows, record_points = [], []
-for (kind, magnitude), point in summary.groupby(["perturbation", "magnitude"], sort=False):
-    dqn = point[point["eps"] == 0].iloc[0]
-    best = point[point["eps"] > 0].sort_values(["reward_mean", "eps"],
-                                               ascending=[False, True]).iloc[0]
-    higher = bool(best["reward_lo"] > dqn["reward_hi"])
+for kind, magnitude, dqn, best, higher in nominal_and_best(summary, "reward", True):
     point_rows.append({
         "perturbation": kind, "magnitude": magnitude, "DQN score [95 % CI]": interval(dqn),
         "best ε": best["eps"], "CARRL score [95 % CI]": interval(best),

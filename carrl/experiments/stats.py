@@ -23,7 +23,7 @@ import numpy as np
 import pandas as pd
 
 __all__ = ["BestEps", "best_eps_bootstrap", "bootstrap_means", "check_rows", "interval_text",
-           "mean_interval", "METRIC_LABELS", "METRICS", "RATES", "pearson",
+           "mean_interval", "METRIC_LABELS", "METRICS", "nominal_and_best", "RATES", "pearson",
            "percentile_interval", "resample_indices", "summary_text", "summarize"]
 
 METRICS = ("reward", "collided", "reached_goal", "timed_out", "steps", "certified_rate")
@@ -130,6 +130,32 @@ def summarize(
             row[f"{m}_mean"], row[f"{m}_lo"], row[f"{m}_hi"] = vals[:, j].mean(), lo[j], hi[j]
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def nominal_and_best(summary: pd.DataFrame, metric: str, higher_is_better: bool
+                     ) -> list[tuple[Any, float, pd.Series, pd.Series, bool]]:
+    """Per perturbation and magnitude of ``summary``: ``(kind, magnitude, nominal, best, apart)``.
+
+    ``nominal`` is the row at eps = 0 (the DQN), ``best`` the row of the eps > 0 with the best
+    mean ``metric`` (ties: the smallest eps), ``apart`` whether their intervals are disjoint
+    with ``best`` on the better side. The eps is chosen on the episodes it is shown on (in
+    sample, as the paper's Fig. 3 does), so the comparison is optimistic for CARRL.
+
+    :param summary: ``summarize`` output with ``perturbation``, ``magnitude`` and ``eps``.
+    :param metric: the metric compared (its ``_mean``, ``_lo`` and ``_hi`` columns).
+    :param higher_is_better: True for a score, False for a rate to cut (crashes).
+    """
+    check_rows(summary, ["perturbation", "magnitude", "eps", f"{metric}_mean", f"{metric}_lo",
+                         f"{metric}_hi"])
+    out = []
+    for (kind, magnitude), point in summary.groupby(["perturbation", "magnitude"], sort=False):
+        nominal = point[point["eps"] == 0].iloc[0]
+        best = point[point["eps"] > 0].sort_values(
+            [f"{metric}_mean", "eps"], ascending=[not higher_is_better, True]).iloc[0]
+        apart = best[f"{metric}_lo"] > nominal[f"{metric}_hi"] if higher_is_better \
+            else best[f"{metric}_hi"] < nominal[f"{metric}_lo"]
+        out.append((kind, float(magnitude), nominal, best, bool(apart)))
+    return out
 
 
 def interval_text(mean: float, lo: float, hi: float, percent: bool, digits: int) -> str:

@@ -147,3 +147,22 @@ def test_summarize_bootstrap_interval() -> None:
         stats.summarize(df.drop(columns="reward"))
     with pytest.raises(ValueError):
         stats.summarize(df.iloc[:0])
+
+
+def test_nominal_and_best_picks_the_best_eps_and_says_whether_the_intervals_part() -> None:
+    rows = []
+    for eps, mean, half in ((0.0, 0.5, 0.05), (0.1, 0.7, 0.05), (0.2, 0.7, 0.01), (0.3, 0.2, 0.1)):
+        rows.append({"perturbation": "pgd", "magnitude": 0.02, "eps": eps, "reward_mean": mean,
+                     "reward_lo": mean - half, "reward_hi": mean + half})
+    for eps, mean in ((0.0, 0.5), (0.1, 0.52)):
+        rows.append({"perturbation": "none", "magnitude": 0.0, "eps": eps, "reward_mean": mean,
+                     "reward_lo": mean - 0.05, "reward_hi": mean + 0.05})
+    summary = pd.DataFrame(rows)
+    (kind, m, nominal, best, apart), (_, _, _, flat, overlap) = stats.nominal_and_best(
+        summary, "reward", True)
+    assert (kind, m, nominal["eps"], best["eps"], apart) == ("pgd", 0.02, 0.0, 0.1, True)
+    assert flat["eps"] == 0.1 and not overlap  # 0.52 +- 0.05 overlaps 0.5 +- 0.05
+    (_, _, _, worst, below), _ = stats.nominal_and_best(summary, "reward", False)
+    assert worst["eps"] == 0.3 and below  # lowest mean; 0.2 + 0.1 lies below 0.5 - 0.05
+    with pytest.raises(ValueError, match="lacks columns"):
+        stats.nominal_and_best(summary, "collided", False)
