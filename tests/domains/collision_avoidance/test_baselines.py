@@ -23,8 +23,8 @@ def test_inflate_radius_grows_the_other_agent_and_shrinks_the_gap() -> None:
     changed = [OBS_NAMES.index(n) for n in ("other_radius", "combined_radius", "dist_to_other")]
     np.testing.assert_array_equal(np.delete(shown, changed, axis=1),
                                   np.delete(OBS, changed, axis=1))
-    # hypot(0.3, 0.4) = 0.5 within 1 ulp on any libm, one correctly rounded float64 add per
-    # entry, and the difference is exact (Sterbenz): at most 2 ulp of 1.74, 4.4e-16, on any CPU
+    # hypot(0.3, 0.4) = 0.5 within 1 ulp on any libm, then one correctly rounded float64 add
+    # per entry and the difference (each at most half an ulp of 1.74): under 4.4e-16 on any CPU
     np.testing.assert_allclose(shown[:, changed] - OBS[:, changed],
                                [[0.5, 0.5, -0.5]] * 2, rtol=0, atol=1e-15)
     np.testing.assert_array_equal(inflate_radius(OBS, SENSED_POSITION.errors(0.0), math.inf), OBS)
