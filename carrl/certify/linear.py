@@ -148,16 +148,14 @@ _FIXED_ENTRIES = 1 << 22
 class _FixedRows:
     """The rows ``c`` of ``W^(k)`` (or ``[W^(k); -W^(k)]``) and their products with ``W^(k-1)``.
 
-    ``c_T``, ``pos_T``, ``neg_T``: ``c``, ``c+``, ``c-`` transposed, ``(n_j, R)``; ``signs_T``:
-    ``[c+; c-]`` transposed, ``(2 n_j, R)``; ``K``: ``c o W^(j)`` (Fast-Lin) or
-    ``[c+ o W^(j); c- o W^(j)]`` (CROWN), ``(1 or 2 n_j, R, n_{j-1})`` with
-    ``(c o W)[i, r, :] = c[r, i] W[i, :]``.
+    ``rows_T``: Fast-Lin's ``c``, ``c+``, ``c-`` transposed (``(n_j, R)`` each), or CROWN's
+    ``[c+, c-]`` transposed (``(2 n_j, R)``); ``K``: ``c o W^(j)`` (Fast-Lin, ``(n_j,
+    R, n_{j-1})``) or, for CROWN's ``c = [W^(k); -W^(k)]``, ``[W^(k) o W^(j); |W^(k)| o W^(j)] /
+    2`` (``(2 n_j, R / 2, n_{j-1})``), with ``(c o W)[i, r, :] = c[r, i] W[i, :]``.
     """
 
-    c_T: np.ndarray
-    pos_T: np.ndarray
-    neg_T: np.ndarray
-    signs_T: np.ndarray
+    R: int
+    rows_T: tuple[np.ndarray, ...]
     K: np.ndarray
 
     def flat(self, net: PreparedNet, key: tuple, columns: np.ndarray | None) -> np.ndarray:
@@ -178,47 +176,63 @@ def _fixed_rows(net: PreparedNet, k: int, shared: bool) -> _FixedRows | None:
     """``_FixedRows`` of layer ``k`` (made once per snapshot), or None where they are too large."""
     c = net.W[k] if shared else net.W_both[k]
     nxt = net.W[k - 1]
-    if (1 if shared else 2) * c.size * nxt.shape[1] > _FIXED_ENTRIES:
+    if c.size * nxt.shape[1] > _FIXED_ENTRIES:  # the entries of K
         return None
 
     def make() -> _FixedRows:
-        pos, neg = np.maximum(c, 0), np.minimum(c, 0)
-
         def outer(part: np.ndarray) -> np.ndarray:
             return part.T[:, :, None] * nxt[:, None, :]
 
-        K = outer(c) if shared else np.concatenate([outer(pos), outer(neg)])
-        signs = np.concatenate([pos, neg], axis=1)
-        return _FixedRows(*(_read_only(a) for a in (c.T, pos.T, neg.T, signs.T, K)))
+        pos, neg = np.maximum(c, 0), np.minimum(c, 0)
+        if shared:
+            parts, K = (c, pos, neg), outer(c)
+        else:
+            half = net.W[k] / 2  # exact: a power of two
+            parts = (np.concatenate([pos, neg], axis=1),)
+            K = np.concatenate([outer(half), outer(np.abs(half))])
+        return _FixedRows(len(c), tuple(_read_only(a.T) for a in parts), _read_only(K))
 
     return net.derived(("fixed rows", k, shared), make)
 
 
 def _substitute_fixed(rows: _Rows, r: _Relu, fixed: _FixedRows, flat_K: np.ndarray,
                       nxt_const: np.ndarray) -> None:
-    """``_substitute`` for the first step, where ``c`` is ``W^(k)``'s rows: one matrix product.
+    """``_substitute`` for the first step, where ``c`` is ``W^(k)``'s rows: matrix products.
 
-    ``A^(j) W^(j) = (c+ diag(alpha) + c- diag(D)) W^(j) = [alpha | D] [c+ o W^(j); c- o W^(j)]``
-    (Fast-Lin: ``D (c o W^(j))``) with the products made once per snapshot (``flat_K``, over the
-    moving columns where the next weights are ``W^(1)``'s), so no batch-sized ``A^(j)`` is
-    formed. The constants are products of the batch's slopes with the fixed rows: CROWN's
-    ``c+ alpha b + c- D (b - l)`` in one product ``([alpha | D] o [b | b - l]) [c+; c-]``.
+    ``A^(j) W^(j) = (c+ diag(alpha) + c- diag(D)) W^(j)`` with the products of the rows and
+    ``W^(j)`` made once per snapshot (``flat_K``, over the moving columns where the next weights
+    are ``W^(1)``'s), so no batch-sized ``A^(j)`` is formed. Fast-Lin: ``D (c o W^(j))``.
+    CROWN's rows are ``c = [W; -W]`` (``W = W^(k)``), and ``c+ alpha + c- D = c (alpha + D) / 2 +
+    |c| (alpha - D) / 2``, so with ``P = (alpha + D) (W o W^(j)) / 2`` and ``Q = (alpha - D)
+    (|W| o W^(j)) / 2`` the rows of ``W`` get ``Q + P`` and those of ``-W`` get ``Q - P``: two
+    products of half the size of ``[alpha | D] [c+ o W^(j); c- o W^(j)]``. Each term still
+    lies within ``|c| |W^(j)|`` (``(|alpha + D| + |alpha - D|) / 2 = max(alpha, D) <= 1``) and
+    takes three roundings besides its dot product (the slopes' sum, ``c o W^(j)``, ``Q + P``),
+    as ``carrl.certify.kernel.rounding_margin`` counts. The constants are products of the
+    batch's slopes with the fixed rows: CROWN's ``c+ alpha b + c- D (b - l)`` in one product
+    ``([alpha | D] o [b | b - l]) [c+; c-]``.
     """
-    R = fixed.c_T.shape[1]
+    (batch, n), R = r.D.shape, fixed.R
     if rows.upper_const is not None:  # Fast-Lin: lower and upper share A^(j) = c diag(D)
-        X = r.D
+        c_T, pos_T, neg_T = fixed.rows_T
         d_l = r.D * r.l_neg  # D l: the upper line's intercept is -D l (>= 0)
-        a_b = (r.D * nxt_const) @ fixed.c_T
-        rows.lower_const = rows.lower_const + (a_b - d_l @ fixed.neg_T)  # - c- (D l)
-        rows.upper_const = rows.upper_const + (a_b - d_l @ fixed.pos_T)  # - c+ (D l)
-    else:
-        X = np.concatenate([r.alpha, r.D], axis=1)
-        lines, n = np.empty_like(X), r.D.shape[1]  # [alpha b | D (b - l)], made in place
-        np.multiply(r.alpha, nxt_const, out=lines[:, :n])
-        np.subtract(nxt_const, r.l_neg, out=lines[:, n:])
-        np.multiply(r.D, lines[:, n:], out=lines[:, n:])
-        rows.lower_const = rows.lower_const + lines @ fixed.signs_T
-    rows.c = (X @ flat_K).reshape(len(X), R, -1)
+        a_b = (r.D * nxt_const) @ c_T
+        rows.lower_const = rows.lower_const + (a_b - d_l @ neg_T)  # - c- (D l)
+        rows.upper_const = rows.upper_const + (a_b - d_l @ pos_T)  # - c+ (D l)
+        rows.c = (r.D @ flat_K).reshape(batch, R, -1)
+        return
+    (signs_T,) = fixed.rows_T
+    lines = np.empty((batch, 2 * n), r.D.dtype)  # [alpha b | D (b - l)], made in place
+    np.multiply(r.alpha, nxt_const, out=lines[:, :n])
+    np.subtract(nxt_const, r.l_neg, out=lines[:, n:])
+    np.multiply(r.D, lines[:, n:], out=lines[:, n:])
+    rows.lower_const = rows.lower_const + lines @ signs_T
+    P = (r.alpha + r.D) @ flat_K[:n]
+    Q = (r.alpha - r.D) @ flat_K[n:]
+    halves = np.empty((batch, 2, P.shape[1]), P.dtype)  # the rows of W, then those of -W
+    np.add(Q, P, out=halves[:, 0])
+    np.subtract(Q, P, out=halves[:, 1])
+    rows.c = halves.reshape(batch, R, -1)
 
 
 def _substitute(rows: _Rows, r: _Relu, nxt: np.ndarray, nxt_const: np.ndarray) -> None:
@@ -300,43 +314,45 @@ def _substitute_into_narrow(
     """
     c = rows.c
     batch, (n_j, width) = len(d_l), nxt.shape
+    nxt_T = np.ascontiguousarray(nxt.T)  # a contiguous operand: the products below run faster
     # the right sides, as rows: alpha [nxt | nxt_const] (Fast-Lin: and D l, for c+ (D l) = c (D l)
     # - c- (D l)), then (D - alpha) [nxt | nxt_const] (CROWN) and D l, made in place in one array
     n_lines = width + 1 + (rows.upper_const is not None)
     right = np.empty((batch, n_lines + (0 if r.gap is None else width + 1) + 1, n_j), d_l.dtype)
     for start, slope in ((0, r.alpha), (n_lines, r.gap)):
         if slope is not None:
-            np.multiply(nxt.T, slope[:, None, :], out=right[:, start:start + width])
+            np.multiply(nxt_T, slope[:, None, :], out=right[:, start:start + width])
             np.multiply(nxt_const, slope, out=right[:, start + width])
     right[:, -1] = d_l
     if rows.upper_const is not None:
         right[:, width + 1] = d_l
     lines, neg_right = right[:, :n_lines], right[:, n_lines:]
-    out = _rows_times(c, lines)  # c alpha [nxt | nxt_const | D l]
+    # the products come as (B, columns, rows): the sums below then run over contiguous rows
+    out = _times_rows(lines, c)  # alpha [nxt | nxt_const | D l] c^T
     if c.ndim == 2 and rows.neg is not None:
         neg = rows.neg
     else:  # c-, in place where c is ours
         neg = _negative_part(c, out=c if c.ndim == 3 else None)
-    neg_out = _rows_times(neg, neg_right)  # c- [(D - alpha) nxt | (D - alpha) nxt_const | D l]
-    h = neg_out[..., -1]  # c- (D l) = A^(j) H^(j) of the lower bound
+    neg_out = _times_rows(neg_right, neg)  # [(D - alpha) nxt | (D - alpha) nxt_const | D l] c-^T
+    h = neg_out[:, -1]  # c- (D l) = A^(j) H^(j) of the lower bound
     if r.gap is not None:
-        both = out[..., : width + 1] + neg_out[..., : width + 1]
-        new_c, a_b = both[..., :width], both[..., width]
+        both = out[:, : width + 1] + neg_out[:, : width + 1]
+        new_c, a_b = both[:, :width], both[:, width]
     else:
-        new_c, a_b = out[..., :width], out[..., width]
-    rows.add(a_b - h, None if rows.upper_const is None else a_b - (out[..., width + 1] - h))
-    rows.c = new_c
+        new_c, a_b = out[:, :width], out[:, width]
+    rows.add(a_b - h, None if rows.upper_const is None else a_b - (out[:, width + 1] - h))
+    rows.c = new_c.mT  # (B, rows, columns), a view
 
 
-def _rows_times(c: np.ndarray, right: np.ndarray) -> np.ndarray:
-    """``c @ right^T`` per ball: ``c`` ``(R, n)`` or ``(B, R, n)``, ``right`` ``(B, w, n)``.
+def _times_rows(right: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """``right @ c^T`` per ball: ``right`` ``(B, w, n)``, ``c`` ``(R, n)`` or ``(B, R, n)``.
 
-    Returns ``(B, R, w)``; fixed rows ``c`` meet the whole batch in one matrix product.
+    Returns ``(B, w, R)``; fixed rows ``c`` meet the whole batch in one matrix product.
     """
     if c.ndim == 3:
-        return c @ right.mT
+        return right @ c.mT
     batch, w, n = right.shape
-    return (right.reshape(batch * w, n) @ c.T).reshape(batch, w, -1).mT
+    return (right.reshape(batch * w, n) @ c.T).reshape(batch, w, -1)
 
 
 def _back_substitute(

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from carrl.domains.cartpole.env import CARTPOLE_NOISE_SIGMA
 from carrl.domains.collision_avoidance.cases import swap_case, swap_family
 from carrl.experiments.sweep import SweepConfig
 
@@ -270,7 +271,7 @@ runs it must not call its column "paper"."""
 CARTPOLE_SETTING: dict[str, Any] = {
     "seeds": 5,
     "episodes": 100,
-    "sigma": 0.25,
+    "sigma": CARTPOLE_NOISE_SIGMA,
     "eps": 0.05,
     "method": "fast-lin",
     "p": math.inf,

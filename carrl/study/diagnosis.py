@@ -33,13 +33,17 @@ import torch
 
 from carrl.certify.network import prepare, q_network
 from carrl.certify.rounding import EXACT, Tolerance, gamma
-from carrl.domains.cartpole.env import CARTPOLE_SENSOR, CartPoleBatch, initial_states
+from carrl.domains.cartpole.env import (
+    CARTPOLE_NOISE_SIGMA,
+    CARTPOLE_SENSOR,
+    CartPoleBatch,
+    initial_states,
+)
 from carrl.experiments.episodes import run_episodes
 from carrl.experiments.seeds import VALIDATION_SEEDS, check_seeds
 from carrl.io import batch_rows
 from carrl.policy import CARRLPolicy
 from carrl.threats.perturbations import UniformNoise
-from carrl.training.validation import NOISE_SIGMA
 
 __all__ = ["carrl_switches", "diagnose", "diagnosis_tolerances", "greedy_states",
            "input_gradients", "noisy_states", "nominal_states"]
@@ -91,7 +95,7 @@ def greedy_states(
 
 
 def noisy_states(
-    net: Any, sigma: float = NOISE_SIGMA, seeds: Sequence[int] = VALIDATION_SEEDS,
+    net: Any, sigma: float = CARTPOLE_NOISE_SIGMA, seeds: Sequence[int] = VALIDATION_SEEDS,
     episodes_per_seed: int = 20,
 ) -> np.ndarray:
     """Observations ``(n, 4)`` the greedy network acts on under uniform noise ``sigma``.

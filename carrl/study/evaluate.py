@@ -49,7 +49,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from carrl.certify.network import linear_relu_layers, q_network
-from carrl.domains.cartpole.env import CARTPOLE_MAX_STEPS, OBS_NAMES
+from carrl.domains.cartpole.env import CARTPOLE_MAX_STEPS, CARTPOLE_NOISE_SIGMA, OBS_NAMES
 from carrl.experiments.cache import weights_digest
 from carrl.experiments.compare import TIES_COLUMN
 from carrl.experiments.seeds import EVALUATION_SEEDS, VALIDATION_SEEDS, check_seeds
@@ -65,7 +65,6 @@ from carrl.io import (
 from carrl.models import load_model
 from carrl.study.diagnosis import carrl_switches, diagnose, noisy_states, nominal_states
 from carrl.study.distribution import POINT_COLUMNS, RESULT_COLUMNS
-from carrl.training.validation import NOISE_SIGMA
 
 __all__ = [
     "EPISODE_COLUMNS",
@@ -104,7 +103,7 @@ class EvalProtocol:
     """The evaluation grid of every network (defaults: the paper's protocol)."""
 
     eps: tuple[float, ...] = EVAL_EPS
-    sigma: float = NOISE_SIGMA
+    sigma: float = CARTPOLE_NOISE_SIGMA
     seeds: tuple[int, ...] = EVALUATION_SEEDS
     episodes: int = 100
     method: str = "fast-lin"

@@ -28,6 +28,7 @@ import pandas as pd
 from torch import nn
 
 from carrl.certify.rounding import EXACT, Tolerance, gamma, sum_tolerance
+from carrl.domains.cartpole.env import CARTPOLE_NOISE_SIGMA
 from carrl.experiments.cache import weights_digest
 from carrl.experiments.compare import Comparison, StaleDataError, compare_rows, compare_values
 from carrl.experiments.seeds import VALIDATION_SEEDS
@@ -47,7 +48,7 @@ from carrl.study.evaluate import (
     run_protocol,
     subset,
 )
-from carrl.training.validation import NOISE_SIGMA, validation_rewards
+from carrl.training.validation import validation_rewards
 
 __all__ = [
     "REGENERATE",
@@ -261,12 +262,12 @@ def _replay_diagnosis(results: StudyResults, seed: int, net: nn.Sequential) -> C
                                                    tolerances[key]))
     out = out.merge(_after_ties(diagnosed, ties))
     episodes = int(row["validation_episodes"])
-    rewards = validation_rewards(net, (0.0, NOISE_SIGMA), VALIDATION_SEEDS, episodes)
+    rewards = validation_rewards(net, (0.0, CARTPOLE_NOISE_SIGMA), VALIDATION_SEEDS, episodes)
     mean = sum_tolerance(len(rewards[0.0]), what="a mean of whole-number rewards")
     out = out.merge(compare_values(f"{name} validation clean", row["clean"],
                                    rewards[0.0].mean(), mean),
                     compare_values(f"{name} validation noisy", row["noisy"],
-                                   rewards[NOISE_SIGMA].mean(), mean))
+                                   rewards[CARTPOLE_NOISE_SIGMA].mean(), mean))
     return out
 
 

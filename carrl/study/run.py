@@ -48,6 +48,7 @@ import pandas as pd
 from stable_baselines3 import DQN
 from tqdm.auto import tqdm
 
+from carrl.domains.cartpole.env import CARTPOLE_NOISE_SIGMA
 from carrl.experiments.seeds import VALIDATION_SEEDS
 from carrl.io import atomic_write, atomic_write_text, ensure_writable, sha256_file
 from carrl.study.diagnosis import diagnose, nominal_states
@@ -55,7 +56,7 @@ from carrl.study.distribution import distribution_summary, per_network
 from carrl.study.evaluate import EVAL_RECORDS, STUDY_DATA, EvalProtocol, evaluate_networks
 from carrl.training.train import TrainConfig, get_config, train
 from carrl.training.tuning import config_from_params
-from carrl.training.validation import NOISE_SIGMA, validation_rewards
+from carrl.training.validation import validation_rewards
 
 __all__ = [
     "CLEAN_THRESHOLD",
@@ -90,10 +91,10 @@ def selection_rule(threshold: float = CLEAN_THRESHOLD) -> str:
     return (
         "Among the networks whose clean greedy mean reward on the validation seeds "
         f"{list(VALIDATION_SEEDS)} is >= {threshold:g}, the one with the median mean reward "
-        f"under uniform noise sigma = {NOISE_SIGMA:g} on all four observations (same seeds and "
-        "episodes); with an even number of eligible networks, the lower of the two middle ones; "
-        "ties broken by the smaller training seed. Fixed before any CARRL result and without "
-        "the evaluation seeds 0-4."
+        f"under uniform noise sigma = {CARTPOLE_NOISE_SIGMA:g} on all four observations (same "
+        "seeds and episodes); with an even number of eligible networks, the lower of the two "
+        "middle ones; ties broken by the smaller training seed. Fixed before any CARRL result and "
+        "without the evaluation seeds 0-4."
     )
 
 
@@ -244,7 +245,8 @@ def validate_network(model_path: str | os.PathLike[str], episodes_per_seed: int 
     :param diagnosis_episodes: validation episodes per seed for the diagnosis's nominal states.
     """
     model = DQN.load(model_path, device="cpu")
-    rewards = validation_rewards(model, (0.0, NOISE_SIGMA), VALIDATION_SEEDS, episodes_per_seed)
+    rewards = validation_rewards(model, (0.0, CARTPOLE_NOISE_SIGMA), VALIDATION_SEEDS,
+                                 episodes_per_seed)
     states = nominal_states(model, VALIDATION_SEEDS, diagnosis_episodes)
     return {
         "model": str(model_path),
@@ -252,7 +254,7 @@ def validate_network(model_path: str | os.PathLike[str], episodes_per_seed: int 
         "seeds": list(VALIDATION_SEEDS),
         "episodes_per_seed": int(episodes_per_seed),
         "clean": _stats(rewards[0.0]),
-        "noisy": {"sigma": NOISE_SIGMA, **_stats(rewards[NOISE_SIGMA])},
+        "noisy": {"sigma": CARTPOLE_NOISE_SIGMA, **_stats(rewards[CARTPOLE_NOISE_SIGMA])},
         "diagnosis": {**diagnose(model, states), "episodes_per_seed": diagnosis_episodes},
     }
 

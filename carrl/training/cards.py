@@ -29,6 +29,7 @@ import torch
 from carrl.certify.network import linear_relu_layers
 from carrl.certify.rounding import Tolerance, gamma
 from carrl.domains import get_domain
+from carrl.domains.cartpole.env import CARTPOLE_NOISE_SIGMA
 from carrl.experiments.compare import TIES_COLUMN, Comparison, compare_records
 from carrl.experiments.stats import summarize
 from carrl.experiments.sweep import SweepConfig, row_tolerances, sweep
@@ -67,7 +68,7 @@ __all__ = [
 CARDS: dict[str, CardSpec] = {
     "cartpole": CardSpec(
         domain="cartpole", eps_values=(0.0, 0.01, 0.02, 0.05),
-        perturbations={"none": [0.0], "uniform": [0.25]}, bar=cartpole_bar,
+        perturbations={"none": [0.0], "uniform": [CARTPOLE_NOISE_SIGMA]}, bar=cartpole_bar,
         labels={"reached_goal": "balanced 200 %", "collided": "fell %"},
         rates="balanced and fell rates", digits=1),
     "collision-avoidance": CardSpec(

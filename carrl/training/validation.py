@@ -18,10 +18,7 @@ import numpy as np
 from carrl.experiments.seeds import VALIDATION_SEEDS, check_seeds
 from carrl.experiments.sweep import SweepConfig, sweep
 
-__all__ = ["NOISE_SIGMA", "validation_rewards"]
-
-NOISE_SIGMA = 0.25
-"""The paper's CartPole noise: uniform, sigma = 0.25 on all four observations (Sec. 5.2)."""
+__all__ = ["validation_rewards"]
 
 
 def validation_rewards(

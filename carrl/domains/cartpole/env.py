@@ -16,13 +16,16 @@ from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
 
 from carrl.threats.sensor import DirectSensor
 
-__all__ = ["CARTPOLE_MAX_STEPS", "CARTPOLE_SENSOR", "OBS_NAMES", "CartPoleBatch", "initial_states"]
+__all__ = ["CARTPOLE_MAX_STEPS", "CARTPOLE_NOISE_SIGMA", "CARTPOLE_SENSOR", "OBS_NAMES",
+           "CartPoleBatch", "initial_states"]
 
 CARTPOLE_MAX_STEPS = 200
 """The paper's episodes are capped at 200 steps (the reward is the number of steps balanced)."""
 OBS_NAMES = ("cart_position", "cart_velocity", "pole_angle", "pole_angular_velocity")
 CARTPOLE_SENSOR = DirectSensor("all-state", len(OBS_NAMES), range(len(OBS_NAMES)))
 """The paper's CartPole perturbation: noise on all four observations, nothing derived."""
+CARTPOLE_NOISE_SIGMA = 0.25
+"""The paper's CartPole noise: uniform, sigma = 0.25 on all four observations (Sec. 5.2)."""
 
 
 def initial_states(seed: int, episodes: Sequence[int] | np.ndarray) -> np.ndarray:
