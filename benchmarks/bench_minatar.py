@@ -55,7 +55,6 @@ except ImportError as error:
     raise SystemExit(f"bench_minatar: {error}") from error
 
 
-
 def frames(model, n: int) -> np.ndarray:
     """``n`` flat observations of greedy play (episodes of seed 0), the states the DQN meets."""
     batch = MinAtarBatch([(0, e) for e in range(64)])

@@ -99,7 +99,8 @@ LARGE_BATCH = 16
 # per ball) stay within this many bytes. glibc hands freed multi-megabyte blocks back to the OS
 # and fresh ones cost page faults: at 1024 balls of the paper's network CROWN took 1,700 faults
 # and 11.8 ms per call in one pass, none and 8.2 ms in two passes of 512 (CPU time, one thread).
-# Four passes of 256 (float32) then ran 2-14 % faster than two of 512 (the arrays stay in cache).
+# Since CROWN's first step takes two half-size products, four passes of 256 (float32) run 2-14 %
+# faster than two of 512 (measured at 1024 balls, interleaved runs; float64: 128 as fast as 256).
 _CHUNK_BYTES = 1 << 23
 
 

@@ -172,6 +172,9 @@ def test_greedy_states_are_gymnasiums_cartpole_played_step_by_step() -> None:
                     action = int(double(torch.as_tensor(obs, dtype=torch.float64)).argmax())
                 obs, _, terminated, truncated, _ = env.step(action)
                 done = terminated or truncated
+    # Exact on any CPU: both envs run gymnasium's same float64 formulas through the same numpy
+    # ufuncs (elementwise, so a batch of N rounds each episode as a batch of 1 does), and the
+    # actions are discrete (float64 decisions, none of them a near tie).
     assert ties == 0
     np.testing.assert_array_equal(states, np.asarray(expected, dtype=np.float32))
 
