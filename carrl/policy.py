@@ -38,7 +38,7 @@ from carrl.certify.ball import Ball, check_p
 from carrl.certify.kernel import QBounds, bound_arrays
 from carrl.certify.margins import margin_lower_bounds
 from carrl.certify.network import PreparedNet, prepare, q_network
-from carrl.certify.rounding import gamma
+from carrl.certify.rounding import gamma, next_float
 from carrl.certify.techniques import KERNELS, check_method
 from carrl.threats.sensor import DirectSensor, Sensor
 
@@ -82,13 +82,13 @@ def forward_margin(net: PreparedNet, obs: np.ndarray) -> np.ndarray:
     :param obs: ``(B, n)`` observations.
     """
     n = sum(fan_in + 1 for fan_in in net.fan_ins) + 1
-    return gamma(n, net.W[1].dtype) * net.magnitude(obs).max(axis=1)
+    return gamma(n, net.W[1].dtype) * net.peak_magnitude(obs)
 
 
 def _widen(values: np.ndarray, margin: np.ndarray, down: bool) -> np.ndarray:
     """``values -+ margin`` per row, rounded outward (never back inside)."""
     out = values - margin[:, None] if down else values + margin[:, None]
-    return np.nextafter(out, -np.inf if down else np.inf)
+    return next_float(out, down)
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ import torch
 
 from carrl.certify.ball import Ball, dual_norm_term
 from carrl.certify.network import LARGE_BATCH, PreparedNet, prepare
-from carrl.certify.rounding import gamma
+from carrl.certify.rounding import gamma, next_float
 
 __all__ = ["Kernel", "LayerInput", "QBounds", "bound_arrays", "check_finite", "layer_input",
            "matvec", "rounding_margin", "run"]
@@ -123,7 +123,7 @@ def rounding_margin(net: PreparedNet, ball: Ball, dtype: Any = None) -> np.ndarr
     dtype = net.W[1].dtype if dtype is None else dtype
     factor = net.derived(("rounding margin", dtype), lambda: (net.depth + 1) * gamma(
         sum(fan_in + 3 for fan_in in net.fan_ins), dtype))
-    return factor * np.maximum.reduce(net.magnitude(ball.center, ball.eps), axis=1)
+    return factor * net.peak_magnitude(ball.center, ball.eps)
 
 
 def _outward(lower: np.ndarray, upper: np.ndarray,
@@ -135,9 +135,9 @@ def _outward(lower: np.ndarray, upper: np.ndarray,
     """
     shift = margin.astype(lower.dtype)
     if lower.dtype != margin.dtype:
-        shift = np.nextafter(shift, np.inf)
+        shift = next_float(shift, down=False)
     shift = shift[:, None]
-    return np.nextafter(lower - shift, -np.inf), np.nextafter(upper + shift, np.inf)
+    return next_float(lower - shift, down=True), next_float(upper + shift, down=False)
 
 
 def check_finite(lower: np.ndarray, upper: np.ndarray, what: str) -> None:

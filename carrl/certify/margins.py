@@ -42,7 +42,7 @@ from carrl.certify.linear import (
     _substitute,
 )
 from carrl.certify.network import PreparedNet, prepare
-from carrl.certify.rounding import gamma
+from carrl.certify.rounding import gamma, next_float
 
 __all__ = ["MARGIN_METHODS", "margin_lower_bounds", "margin_rounding"]
 
@@ -106,7 +106,7 @@ def margin_rounding(net: PreparedNet, ball: Ball) -> np.ndarray:
     """
     dtype = net.W[1].dtype
     factor = (net.depth + 1) * gamma(sum(fan_in + 3 for fan_in in net.fan_ins) + 1, dtype)
-    return 2 * factor * net.magnitude(ball.center, ball.eps).max(axis=1)
+    return 2 * factor * net.peak_magnitude(ball.center, ball.eps)
 
 
 def margin_lower_bounds(net: Any, ball: Ball, chosen: Any, method: str = "crown",
@@ -144,7 +144,7 @@ def margin_lower_bounds(net: Any, ball: Ball, chosen: Any, method: str = "crown"
     margin = margin_rounding(net, ball)
     shift = margin.astype(lower.dtype)
     if lower.dtype != margin.dtype:
-        shift = np.nextafter(shift, np.inf)
-    lower = np.nextafter(lower - shift[:, None], -np.inf)
+        shift = next_float(shift, down=False)
+    lower = next_float(lower - shift[:, None], down=True)
     check_finite(lower, lower, "margin")
     return lower, margin

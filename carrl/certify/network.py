@@ -181,6 +181,20 @@ class PreparedNet:
                 + self.abs_offset
         return (np.abs(center) + eps) @ self.abs_chain.T + self.abs_offset
 
+    def peak_magnitude(self, center: np.ndarray, eps: np.ndarray | float = 0.0) -> np.ndarray:
+        """``max_a mu_a`` ``(B,)``: ``magnitude``'s largest output per box (float64).
+
+        The same products, made as ``(n_m, B)`` so the maximum runs over contiguous rows: about
+        three times faster than ``magnitude(...).max(axis=1)`` on a ``(1024, 11)`` batch.
+
+        :param center: ``(B, n_0)`` box centres.
+        :param eps: the box's half-widths (a scalar or broadcastable to ``center``).
+        """
+        size = np.abs(center) + eps
+        if self.input_divisor is not None:
+            size = size / self.input_divisor
+        return np.maximum.reduce(self.abs_chain @ size.T + self.abs_offset[:, None], axis=0)
+
     def forward(self, x: np.ndarray) -> np.ndarray:
         """The Q-values ``(B, n_m)`` of observations ``x`` ``(B, n_0)``, in the snapshot's dtype.
 

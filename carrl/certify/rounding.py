@@ -43,7 +43,8 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["EXACT", "Tolerance", "chain_tolerance", "gamma", "sum_tolerance", "unit_roundoff"]
+__all__ = ["EXACT", "Tolerance", "chain_tolerance", "gamma", "next_float", "sum_tolerance",
+           "unit_roundoff"]
 
 _UNIT_ROUNDOFF = {np.dtype(np.float32): 2.0**-24, np.dtype(np.float64): 2.0**-53}
 _TORCH = {torch.float32: np.dtype(np.float32), torch.float64: np.dtype(np.float64)}
@@ -77,6 +78,45 @@ def gamma(n: int, dtype: Any) -> float:
     if nu >= 1:
         raise ValueError(f"gamma_{n} is unbounded in {dtype}: n u = {nu} >= 1")
     return nu / (1 - nu)
+
+
+# Arrays of at least this many numbers take next_float's integer steps (below it numpy's call
+# overhead, a microsecond per operation, outweighs libm's per-element cost).
+_INTEGER_STEPS_FROM = 256
+_BITS = {np.dtype(np.float32): np.int32, np.dtype(np.float64): np.int64}
+
+
+def _from_zero(dtype: np.dtype, down: bool) -> Any:
+    """The bits of the smallest denormal on the step's side of zero: where a zero steps to."""
+    tiny = np.finfo(dtype).smallest_subnormal
+    return np.array(-tiny if down else tiny, dtype).view(_BITS[dtype])[()]
+
+
+_FROM_ZERO = {(dtype, down): _from_zero(dtype, down) for dtype in _BITS for down in (True, False)}
+
+
+def next_float(values: np.ndarray, down: bool) -> np.ndarray:
+    """``np.nextafter(values, -inf if down else inf)``, bit for bit: one float outward.
+
+    numpy's ``nextafter`` calls libm once per number: 0.2 ms for a ``(1024, 11)`` array on a 2 GHz
+    Xeon, and the outward rounding of a batch's bounds takes two, a sixth of IBP's time. Large
+    finite float arrays instead step their bit patterns as integers: the patterns of floats of
+    one sign are ordered like the floats' magnitudes, so ``+-1`` on them is one float towards or
+    away from zero. A zero (of either sign) steps to the smallest denormal on the step's side;
+    arrays with anything not finite go to ``nextafter``.
+
+    :param values: a float array.
+    :param down: towards ``-inf`` (else ``+inf``).
+    """
+    values = np.asarray(values)
+    bits_type = _BITS.get(values.dtype)
+    if bits_type is None or values.size < _INTEGER_STEPS_FROM or not np.isfinite(values).all():
+        return np.nextafter(values, -np.inf if down else np.inf)
+    bits = values.view(bits_type)
+    away = (bits >> (8 * values.itemsize - 1)) | 1  # +1 where the sign bit is clear, else -1
+    out = bits - away if down else bits + away
+    np.copyto(out, _FROM_ZERO[values.dtype, down], where=values == 0)
+    return out.view(values.dtype)
 
 
 @dataclass(frozen=True)

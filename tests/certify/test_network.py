@@ -1,11 +1,13 @@
 """Conversion of user networks (Sequential, SB3 DQN, QNetwork) to the shapes the math uses."""
 
+import numpy as np
 import pytest
 import torch
 from stable_baselines3 import DQN
 from torch import nn
 
-from carrl.certify.network import linear_relu_layers, q_network
+from carrl.certify.network import _from_arrays, linear_relu_layers, q_network
+from carrl.certify.rounding import sum_tolerance
 
 
 def test_sequential_layers_round_trip():
@@ -46,3 +48,21 @@ def test_unsupported_networks_raise_type_error(net, message):
 def test_unknown_object_raises_type_error():
     with pytest.raises(TypeError, match="Sequential"):
         q_network(object())
+
+
+@pytest.mark.parametrize("divisor", [None, 255.0])
+def test_peak_magnitude_is_the_largest_output_magnitude(divisor):
+    """The same float64 products in the other orientation: within two roundings of the chain's
+    dot products (n_0 terms and the offset, all non-negative) relative to the value."""
+    rng = np.random.default_rng(3)
+    weights = [rng.normal(size=(7, 5)), rng.normal(size=(4, 7))]
+    biases = [rng.normal(size=7), rng.normal(size=4)]
+    net = _from_arrays(weights, biases, input_divisor=divisor)
+    center, eps = rng.normal(size=(300, 5)) * 10, rng.uniform(0, 1, size=(300, 5))
+    expected = net.magnitude(center, eps).max(axis=1)
+    got = net.peak_magnitude(center, eps)
+    assert got.shape == (300,)
+    assert sum_tolerance(5 + 1).allows(expected, got).all()
+    # the maximum, not another output: the second largest is further away than the tolerance
+    second = np.sort(net.magnitude(center, eps), axis=1)[:, -2]
+    assert not sum_tolerance(5 + 1).allows(second, got).any()
