@@ -23,7 +23,7 @@ from carrl.certify.network import LARGE_BATCH, PreparedNet, prepare
 from carrl.certify.rounding import gamma, next_float
 
 __all__ = ["Kernel", "LayerInput", "QBounds", "bound_arrays", "check_finite", "layer_input",
-           "matvec", "rounding_margin", "run"]
+           "matvec", "rounding_margin", "run", "widen"]
 
 @dataclass(frozen=True)
 class QBounds:
@@ -128,16 +128,25 @@ def rounding_margin(net: PreparedNet, ball: Ball, dtype: Any = None) -> np.ndarr
 
 def _outward(lower: np.ndarray, upper: np.ndarray,
              margin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``lower - margin`` and ``upper + margin`` per row, rounded away from the bounds.
+    """``lower - margin`` and ``upper + margin`` per row, rounded away from the bounds."""
+    return widen(lower, margin, down=True), widen(upper, margin, down=False)
 
-    The margin is rounded up into the bounds' dtype, and each shifted bound, rounded to nearest,
-    moved one step outward: never inside the exact ``lower - margin``, ``upper + margin``.
+
+def widen(values: np.ndarray, margin: np.ndarray, down: bool) -> np.ndarray:
+    """``values -+ margin`` per row, never inside the exact result.
+
+    The margin is rounded up into the values' dtype, and each shifted value, rounded to nearest,
+    moved one float outward (``next_float``).
+
+    :param values: ``(B, n)`` bounds.
+    :param margin: ``(B,)`` non-negative margins (float64).
+    :param down: subtract (a lower bound) or add (an upper bound).
     """
-    shift = margin.astype(lower.dtype)
-    if lower.dtype != margin.dtype:
+    shift = margin.astype(values.dtype)
+    if values.dtype != margin.dtype:
         shift = next_float(shift, down=False)
-    shift = shift[:, None]
-    return next_float(lower - shift, down=True), next_float(upper + shift, down=False)
+    shifted = values - shift[:, None] if down else values + shift[:, None]
+    return next_float(shifted, down)
 
 
 def check_finite(lower: np.ndarray, upper: np.ndarray, what: str) -> None:

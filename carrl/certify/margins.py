@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from carrl.certify.ball import Ball, dual_norm_term
-from carrl.certify.kernel import LayerInput, check_finite, layer_input
+from carrl.certify.kernel import LayerInput, check_finite, layer_input, widen
 from carrl.certify.linear import (
     RELAXATIONS,
     Relaxation,
@@ -42,7 +42,7 @@ from carrl.certify.linear import (
     _substitute,
 )
 from carrl.certify.network import PreparedNet, prepare
-from carrl.certify.rounding import gamma, next_float
+from carrl.certify.rounding import gamma
 
 __all__ = ["MARGIN_METHODS", "margin_lower_bounds", "margin_rounding"]
 
@@ -142,9 +142,6 @@ def margin_lower_bounds(net: Any, ball: Ball, chosen: Any, method: str = "crown"
                      else _linear_margins(net, rows, RELAXATIONS[method], part))
     lower = np.concatenate(parts) if parts else np.empty((0, net.n_outputs), net.W[1].dtype)
     margin = margin_rounding(net, ball)
-    shift = margin.astype(lower.dtype)
-    if lower.dtype != margin.dtype:
-        shift = next_float(shift, down=False)
-    lower = next_float(lower - shift[:, None], down=True)
+    lower = widen(lower, margin, down=True)
     check_finite(lower, lower, "margin")
     return lower, margin

@@ -176,24 +176,25 @@ class PreparedNet:
         :param center: ``(B, n_0)`` box centres.
         :param eps: the box's half-widths (a scalar or broadcastable to ``center``).
         """
-        if self.input_divisor is not None:
-            return ((np.abs(center) + eps) / self.input_divisor) @ self.abs_chain.T \
-                + self.abs_offset
-        return (np.abs(center) + eps) @ self.abs_chain.T + self.abs_offset
+        return self._magnitude_rows(center, eps).T
 
     def peak_magnitude(self, center: np.ndarray, eps: np.ndarray | float = 0.0) -> np.ndarray:
         """``max_a mu_a`` ``(B,)``: ``magnitude``'s largest output per box (float64).
 
-        The same products, made as ``(n_m, B)`` so the maximum runs over contiguous rows: about
-        three times faster than ``magnitude(...).max(axis=1)`` on a ``(1024, 11)`` batch.
+        The products are made as ``(n_m, B)``, so the maximum runs over contiguous rows: about
+        three times faster than over the ``(B, n_m)`` layout on a ``(1024, 11)`` batch.
 
         :param center: ``(B, n_0)`` box centres.
         :param eps: the box's half-widths (a scalar or broadcastable to ``center``).
         """
+        return np.maximum.reduce(self._magnitude_rows(center, eps), axis=0)
+
+    def _magnitude_rows(self, center: np.ndarray, eps: np.ndarray | float) -> np.ndarray:
+        """``magnitude`` transposed, ``(n_m, B)``, as the products make it."""
         size = np.abs(center) + eps
         if self.input_divisor is not None:
             size = size / self.input_divisor
-        return np.maximum.reduce(self.abs_chain @ size.T + self.abs_offset[:, None], axis=0)
+        return self.abs_chain @ size.T + self.abs_offset[:, None]
 
     def forward(self, x: np.ndarray) -> np.ndarray:
         """The Q-values ``(B, n_m)`` of observations ``x`` ``(B, n_0)``, in the snapshot's dtype.

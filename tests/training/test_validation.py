@@ -18,6 +18,7 @@ def test_rewards_per_sigma_are_the_sweeps_episodes_on_validation_seeds() -> None
     assert set(out) == {0.0, CARTPOLE_NOISE_SIGMA} and all(len(v) == 6 for v in out.values())
     rows = sweep(SweepConfig(model, "cartpole", perturbations={"uniform": [CARTPOLE_NOISE_SIGMA]},
                              seeds=(100, 101), episodes=3), cache=False, progress=False)
+    # exact on any CPU: rewards are whole numbers (steps balanced)
     np.testing.assert_array_equal(out[CARTPOLE_NOISE_SIGMA], rows.sort_values(["seed", "episode"])
                                   ["reward"].to_numpy())
 
