@@ -35,10 +35,10 @@ import numpy as np
 import torch
 
 from carrl.certify.ball import Ball, check_p
-from carrl.certify.kernel import QBounds, bound_arrays
+from carrl.certify.kernel import QBounds, bound_arrays, widen
 from carrl.certify.margins import margin_lower_bounds
 from carrl.certify.network import PreparedNet, prepare, q_network
-from carrl.certify.rounding import gamma, next_float
+from carrl.certify.rounding import gamma
 from carrl.certify.techniques import KERNELS, check_method
 from carrl.threats.sensor import DirectSensor, Sensor
 
@@ -83,12 +83,6 @@ def forward_margin(net: PreparedNet, obs: np.ndarray) -> np.ndarray:
     """
     n = sum(fan_in + 1 for fan_in in net.fan_ins) + 1
     return gamma(n, net.W[1].dtype) * net.peak_magnitude(obs)
-
-
-def _widen(values: np.ndarray, margin: np.ndarray, down: bool) -> np.ndarray:
-    """``values -+ margin`` per row, rounded outward (never back inside)."""
-    out = values - margin[:, None] if down else values + margin[:, None]
-    return next_float(out, down)
 
 
 @dataclass(frozen=True)
@@ -279,8 +273,10 @@ class CARRLPolicy:
             nominal = ~robust
             q = net.forward(s[nominal])
             m = forward_margin(net, s[nominal])
-            lower[nominal], upper[nominal], margin[nominal] = _widen(q, m, True), \
-                _widen(q, m, False), m
+            # widened in the net's dtype: a float64 shift stored into float32 would round to
+            # nearest, possibly back inside q -+ m
+            lower[nominal], upper[nominal], margin[nominal] = widen(q, m, True), \
+                widen(q, m, False), m
             if robust.any():
                 idx = np.flatnonzero(robust)
                 ball = Ball.of_checked(s[idx], radius[idx], self.p)

@@ -116,6 +116,24 @@ def test_per_row_eps_mixes_nominal_and_robust_rows() -> None:
     assert (d.actions[20:] != nominal[20:]).any()  # eps = 0.5 changes some decisions
 
 
+def test_float32_nominal_rows_are_never_inside_their_margin() -> None:
+    """A float32 policy's point balls: lower <= q - m and upper >= q + m, with q the float32
+    forward pass and m its rounding margin. q - m is within half a float64 ulp of exact when
+    computed in float64, far less than the float32 step the widening takes, so the comparison
+    holds on any CPU; a float64 shift rounded to nearest into float32 fails it on about half the
+    rows."""
+    net = random_net(2)
+    obs = np.random.default_rng(5).normal(size=(400, 6)).astype(np.float32)
+    eps_rows = np.zeros((400, 6), dtype=np.float32)
+    eps_rows[0, 1] = 0.1  # one robust row: the mixed path, where point balls take the forward pass
+    policy = CARRLPolicy(net, dtype=torch.float32)
+    d = policy.decide(obs, eps_rows)
+    q = policy.prepared().forward(obs[1:].astype(np.float64)).astype(np.float64)
+    m = d.margin[1:, None]
+    assert d.lower.dtype == np.float32 and (m > 0).all()
+    assert (d.lower[1:] <= q - m).all() and (d.upper[1:] >= q + m).all()
+
+
 @pytest.mark.parametrize("method", ["ibp", "fast-lin", "crown"])
 def test_sb3_evaluate_policy_agrees_with_the_episode_runner(method: str) -> None:
     """SB3's evaluate_policy with CARRL's predict plays the same episodes as our batched runner."""
