@@ -154,9 +154,13 @@ class _FixedRows:
     2`` (``(2 n_j, R / 2, n_{j-1})``), with ``(c o W)[i, r, :] = c[r, i] W[i, :]``.
     """
 
-    R: int
     rows_T: tuple[np.ndarray, ...]
     K: np.ndarray
+
+    @property
+    def R(self) -> int:
+        """The number of rows ``c``."""
+        return self.rows_T[0].shape[1]
 
     def flat(self, net: PreparedNet, key: tuple, columns: np.ndarray | None) -> np.ndarray:
         """``K`` as ``(len(K), R n)`` over the moving ``columns`` (made once per columns)."""
@@ -190,7 +194,7 @@ def _fixed_rows(net: PreparedNet, k: int, shared: bool) -> _FixedRows | None:
             half = net.W[k] / 2  # exact: a power of two
             parts = (np.concatenate([pos, neg], axis=1),)
             K = np.concatenate([outer(half), outer(np.abs(half))])
-        return _FixedRows(len(c), tuple(_read_only(a.T) for a in parts), _read_only(K))
+        return _FixedRows(tuple(_read_only(a.T) for a in parts), _read_only(K))
 
     return net.derived(("fixed rows", k, shared), make)
 
