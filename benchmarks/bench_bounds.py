@@ -4,7 +4,9 @@ Prints median times (one CPU thread) at batch 1 and batch 1024 on observations t
 11-64-64-11 DQN meets in the paper's test cases, with the sensor error the paper perturbs (the
 other agent's position, ``SENSED_POSITION``): the nominal forward pass (torch, float32, as SB3
 predicts), IBP, Fast-Lin and CROWN for all 11 actions in one pass on the prepared network
-(``bound_arrays``, rounding margin included) in float32 and float64, the CARRL policy's whole
+(``bound_arrays``, rounding margin included) in float32 and float64, beside Fast-Lin and CROWN
+through the numpy transform (``relaxation_kernel(..., compiled=False)``: what the compiled kernel
+of two-hidden-layer nets replaces, measured in the same rounds), the CARRL policy's whole
 decision (``CARRLPolicy.decide_checked``: ball, bounds, argmax, certificate; and with the joint
 solution certificate, float64), ``q_bounds`` (which
 also builds and checks the ``Ball``), and the paper's way (one call per action, each recomputing
@@ -38,6 +40,7 @@ from torch import nn  # noqa: E402
 from carrl.certify import TECHNIQUES, prepare, q_bounds
 from carrl.certify.exact import exact_q_bounds
 from carrl.certify.kernel import bound_arrays
+from carrl.certify.linear import CROWN, FAST_LIN, relaxation_kernel
 from carrl.certify.network import q_network
 from carrl.certify.techniques import KERNELS
 from carrl.domains.collision_avoidance import (
@@ -112,6 +115,11 @@ def speed_table(net: nn.Sequential, obs: np.ndarray, eps: float, calls: int, rou
         for method, kernel in KERNELS.items():
             candidates[f"{method}, 11 actions, {dtype}"] = (
                 lambda p=prepared, k=kernel: bound_arrays(p, ball, *k))
+        for relaxation in (FAST_LIN, CROWN):  # the numpy transform, which the compiled replaces
+            numpy_kernel = relaxation_kernel(relaxation, compiled=False)
+            candidates[f"{relaxation.name}, {dtype}, numpy"] = (
+                lambda p=prepared, k=numpy_kernel, label=relaxation.label:
+                bound_arrays(p, ball, k, label))
     for dtype, policy in policies.items():
         candidates[f"CARRL decision, crown, {dtype}"] = (
             lambda p=policy: p.decide_checked(obs, errors))

@@ -14,7 +14,8 @@ DQNs as their ``q_net`` computes them, preprocessing included.
 Modules: ``ball`` (the input set and its concretisation), ``network`` (networks converted and
 snapshotted once), ``lowering`` (conv layers as dense matrices, the layer rules), ``sb3`` (SB3's
 ``QNetwork`` as one ``Sequential``), ``kernel`` (what every technique shares, rounding
-included), ``linear`` (Fast-Lin and CROWN, one back-substitution over a ``Relaxation``), ``ibp``,
+included), ``linear`` (Fast-Lin and CROWN, one back-substitution over a ``Relaxation``), ``fused``
+(the same for networks with two hidden layers, compiled by numba: one pass per ball), ``ibp``,
 ``exact``, ``margins`` (bounds of Q-value differences, the specification folded into the last
 layer: the joint solution certificate), ``rounding`` (the floating-point facts every margin and
 tolerance derives from).

@@ -23,7 +23,7 @@ from carrl.certify.network import LARGE_BATCH, PreparedNet, prepare
 from carrl.certify.rounding import gamma, next_float
 
 __all__ = ["Kernel", "LayerInput", "QBounds", "bound_arrays", "check_finite", "layer_input",
-           "matvec", "rounding_margin", "run", "widen"]
+           "layer_overflow", "matvec", "rounding_margin", "run", "widen"]
 
 @dataclass(frozen=True)
 class QBounds:
@@ -147,6 +147,18 @@ def widen(values: np.ndarray, margin: np.ndarray, down: bool) -> np.ndarray:
         shift = next_float(shift, down=False)
     shifted = values - shift[:, None] if down else values + shift[:, None]
     return next_float(shifted, down)
+
+
+def layer_overflow(k: int, dtype: Any) -> ValueError:
+    """The error for a hidden layer whose bounds overflowed (its ReLU lines would be unsound).
+
+    :param k: the layer (1-based, the paper's ``k``).
+    :param dtype: the arithmetic's numpy dtype.
+    """
+    return ValueError(
+        f"the bounds of layer {k} overflowed to inf or NaN in {np.dtype(dtype).name}: eps is too "
+        "large for this network (the ReLU lines would be unsound)"
+    )
 
 
 def check_finite(lower: np.ndarray, upper: np.ndarray, what: str) -> None:

@@ -28,7 +28,17 @@ from typing import Any
 import numpy as np
 
 from carrl.certify.ball import Ball, dual_norm_term
-from carrl.certify.kernel import Kernel, LayerInput, QBounds, check_finite, layer_input, matvec, run
+from carrl.certify.fused import RULES, fits, two_hidden_bounds
+from carrl.certify.kernel import (
+    Kernel,
+    LayerInput,
+    QBounds,
+    check_finite,
+    layer_input,
+    layer_overflow,
+    matvec,
+    run,
+)
 from carrl.certify.network import LARGE_BATCH, PreparedNet, prepare
 
 __all__ = ["CROWN", "FAST_LIN", "RELAXATIONS", "Relaxation", "crown", "fast_lin",
@@ -41,19 +51,28 @@ class Relaxation:
 
     ``lower_slope(l, u, D)`` returns ``alpha`` (any value in [0, 1] is sound); ``shares_lines``
     says ``alpha = D`` everywhere, so the lower and upper bounds of a row share one ``A`` (the
-    kernel then bounds the rows of ``W^(k)`` both ways at once).
+    kernel then bounds the rows of ``W^(k)`` both ways at once). ``compiled`` names the same rule
+    in ``carrl.certify.fused.RULES``, whose compiled kernel then bounds the networks with two
+    hidden layers; None for a rule only ``lower_slope`` states (the numpy transform runs it).
     """
 
     name: str
     label: str
     lower_slope: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
     shares_lines: bool = False
+    compiled: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.compiled is not None and self.compiled not in RULES:
+            raise ValueError(f"compiled={self.compiled!r} names no rule of the compiled kernel; "
+                             f"expected one of {RULES} or None")
 
 
-FAST_LIN = Relaxation("fast-lin", "Fast-Lin", lambda lower, upper, D: D, shares_lines=True)
+FAST_LIN = Relaxation("fast-lin", "Fast-Lin", lambda lower, upper, D: D, shares_lines=True,
+                      compiled="chord")
 """The paper's relaxation: both lines have the chord's slope ``u / (u - l)``."""
 CROWN = Relaxation("crown", "CROWN",
-                   lambda lower, upper, D: (upper > -lower).astype(D.dtype))
+                   lambda lower, upper, D: (upper > -lower).astype(D.dtype), compiled="adaptive")
 """Ours: the lower slope 1 if ``u > -l`` else 0 (also 1 on active and 0 on inactive neurons).
 
 ``u > -l`` is ``u + l > 0`` exactly (a rounded sum has the exact sum's sign), in one call fewer.
@@ -106,10 +125,7 @@ def _relax(lower: np.ndarray, upper: np.ndarray, relaxation: Relaxation, k: int)
     width = u_pos - l_neg
     # also False for NaN; the ufunc's reduce costs a microsecond less than the method at batch 1
     if not np.maximum.reduce(width, axis=None) < math.inf:
-        raise ValueError(
-            f"the bounds of layer {k} overflowed to inf or NaN in {width.dtype.name}: eps is too "
-            "large for this network (the ReLU lines would be unsound)"
-        )
+        raise layer_overflow(k, width.dtype)
     # u / (u - l): 1 where l >= 0 (l_neg = 0), 0 where u <= 0; 0/0 only if l = u = 0 (relu = 0).
     D = u_pos / np.maximum(width, _filled(width.shape, width.dtype, _TINY[width.dtype.type]))
     if relaxation.shares_lines:
@@ -413,12 +429,30 @@ def _linear_bounds(
     return bounds
 
 
-def relaxation_kernel(relaxation: Relaxation) -> Kernel:
+def relaxation_kernel(relaxation: Relaxation, compiled: bool = True) -> Kernel:
     """The kernel of ``relaxation``: the last layer's bounds of ``_linear_bounds``.
 
+    Networks with two hidden layers (every shipped one) take the compiled kernel
+    (``carrl.certify.fused``), which computes the same bounds in fewer operations, where the
+    relaxation names its rule there (``Relaxation.compiled``) and it is the faster: always for
+    CROWN, below ``LARGE_BATCH`` balls where the lower and upper bounds share their lines
+    (Fast-Lin). From there on the transform bounds both with one ``A`` in matrix products that
+    outrun the compiled loop (shipped net, float32, 1,024 balls: 9.9 against 15.6 ms; CROWN,
+    which needs two, 21.9 against 19.8 ms; ``benchmarks/bench_bounds.py`` prints both).
+
     :param relaxation: the ReLU relaxation (``FAST_LIN``, ``CROWN``, ...).
+    :param compiled: False runs the numpy transform on every network (the reference the
+        compiled kernel is tested against, and the benchmark's baseline).
     """
-    return lambda prepared, x: _linear_bounds(prepared, x, relaxation)[-1]
+    rule = relaxation.compiled if compiled else None
+    most = LARGE_BATCH - 1 if relaxation.shares_lines else math.inf  # balls, see above
+
+    def kernel(prepared: PreparedNet, x: LayerInput) -> tuple[np.ndarray, np.ndarray]:
+        if rule is not None and x.batch <= most and fits(prepared):
+            return two_hidden_bounds(prepared, x, rule)
+        return _linear_bounds(prepared, x, relaxation)[-1]
+
+    return kernel
 
 
 def relaxation_bounds(relaxation: Relaxation, net: Any, ball: Ball,

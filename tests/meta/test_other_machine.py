@@ -9,7 +9,10 @@ The child process below perturbs every one of those orders the way such a machin
 - ``ATEN_CPU_CAPABILITY=default``: torch's elementwise and reduction kernels without SIMD;
 - ``MKL_ENABLE_INSTRUCTIONS=AVX2``: MKL's matrix products (torch's BLAS) on the AVX2 code path,
   as on a machine without AVX-512;
-- ``NPY_DISABLE_CPU_FEATURES``: numpy's loops without this CPU's best SIMD extensions.
+- ``NPY_DISABLE_CPU_FEATURES``: numpy's loops without this CPU's best SIMD extensions;
+- ``NUMBA_CPU_NAME=generic``: the compiled bound kernel (``carrl.certify.fused``) built for the
+  baseline x86-64 CPU, whose narrower SIMD lanes and missing fused multiply-add sum and round in
+  another order.
 
 ``OPENBLAS_CORETYPE`` and ``OPENBLAS_L2_SIZE`` are left alone (some machines need their own).
 In the child, the shipped CartPole study is replayed with its diagnosis, the CartPole card is
@@ -54,7 +57,7 @@ def other_machine_env() -> dict[str, str]:
     env = dict(os.environ)
     env.update({"CARRL_BATCH_ROWS": "37", "ATEN_CPU_CAPABILITY": "default",
                 "MKL_ENABLE_INSTRUCTIONS": "AVX2", "NPY_DISABLE_CPU_FEATURES":
-                numpy_simd_to_disable(), "PYTHONHASHSEED": "0"})
+                numpy_simd_to_disable(), "NUMBA_CPU_NAME": "generic", "PYTHONHASHSEED": "0"})
     return env
 
 
