@@ -40,10 +40,10 @@ import numba
 import numpy as np
 
 from carrl.certify.kernel import LayerInput, layer_overflow
-from carrl.certify.network import PreparedNet
+from carrl.certify.network import LARGE_BATCH, PreparedNet
 from carrl.io import cache_dir
 
-__all__ = ["RULES", "fits", "two_hidden_bounds"]
+__all__ = ["NARROW_NET", "RULES", "SMALL_NET", "faster", "fits", "two_hidden_bounds"]
 
 RULES = ("chord", "adaptive")
 """The lower-slope rules the compiled kernel knows: Fast-Lin's ``alpha = D`` and CROWN's
@@ -79,12 +79,44 @@ def _inlined(function: Callable[..., Any]) -> Any:
     return numba.njit(fastmath=_FASTMATH, boundscheck=False, inline="always")(function)
 
 
+SMALL_NET = 100_000
+"""The most weights in the first two layers (``n_0 n_1 + n_1 n_2``) for which the compiled kernel
+is the faster at small batches. Measured (float64): 25-256-256-5 (highway, 72k) at one ball, CROWN
+0.7 against 4.0 ms through the numpy transform; 400-1024-128-6 (MinAtar's conv net, 540k) 150
+against 17 ms, its per-ball loops over 400 moving inputs losing to the transform's products."""
+NARROW_NET = 64 * 64
+"""The most ``n_1 n_2`` for which CROWN's compiled kernel is the faster at large batches too.
+Measured: 11-64-64-11 at 1,024 balls, 19.8 against 21.9 ms (float32), 26.6 against 40.7 ms
+(float64); 25-256-256-5 at 16 and 256 balls, 20.0 against 15.9 and 263 against 234 ms."""
+
+
 def fits(net: PreparedNet) -> bool:
     """Whether ``net`` has two hidden layers, the shape ``two_hidden_bounds`` takes.
 
     :param net: the prepared network.
     """
     return net.depth == 3
+
+
+def faster(net: PreparedNet, batch: int, shares_lines: bool) -> bool:
+    """Whether the compiled kernel beats the numpy transform on ``batch`` balls of ``net``.
+
+    Where it has two hidden layers and at most ``SMALL_NET`` weights in them: below
+    ``LARGE_BATCH`` balls, where the transform runs row by row; from there on only where the
+    lower and upper bounds need lines of their own (CROWN) on a net of at most ``NARROW_NET``
+    hidden products, since there the transform bounds many balls in matrix products, and Fast-Lin
+    both sides with one ``A`` (11-64-64-11, float32, 1,024 balls: 9.9 ms against 15.6 ms compiled).
+
+    :param net: the prepared network.
+    :param batch: the number of balls.
+    :param shares_lines: the relaxation's ``shares_lines``.
+    """
+    if not fits(net):
+        return False
+    n0, n1, n2 = net.n_inputs, net.W[1].shape[0], net.W[2].shape[0]
+    if n0 * n1 + n1 * n2 > SMALL_NET:
+        return False
+    return batch < LARGE_BATCH or (not shares_lines and n1 * n2 <= NARROW_NET)
 
 
 def two_hidden_bounds(net: PreparedNet, x: LayerInput, rule: str) -> tuple[np.ndarray, np.ndarray]:

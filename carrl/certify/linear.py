@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from carrl.certify.ball import Ball, dual_norm_term
-from carrl.certify.fused import RULES, fits, two_hidden_bounds
+from carrl.certify.fused import RULES, faster, two_hidden_bounds
 from carrl.certify.kernel import (
     Kernel,
     LayerInput,
@@ -433,22 +433,19 @@ def relaxation_kernel(relaxation: Relaxation, compiled: bool = True) -> Kernel:
     """The kernel of ``relaxation``: the last layer's bounds of ``_linear_bounds``.
 
     Networks with two hidden layers (every shipped one) take the compiled kernel
-    (``carrl.certify.fused``), which computes the same bounds in fewer operations, where the
-    relaxation names its rule there (``Relaxation.compiled``) and it is the faster: always for
-    CROWN, below ``LARGE_BATCH`` balls where the lower and upper bounds share their lines
-    (Fast-Lin). From there on the transform bounds both with one ``A`` in matrix products that
-    outrun the compiled loop (shipped net, float32, 1,024 balls: 9.9 against 15.6 ms; CROWN,
-    which needs two, 21.9 against 19.8 ms; ``benchmarks/bench_bounds.py`` prints both).
+    (``carrl.certify.fused``), which computes the same bounds in another order, where the
+    relaxation names its rule there (``Relaxation.compiled``) and the kernel was measured the
+    faster (``carrl.certify.fused.faster``: small nets at small batches, and CROWN on nets like
+    the collision-avoidance one at every batch; ``benchmarks/bench_bounds.py`` times both).
 
     :param relaxation: the ReLU relaxation (``FAST_LIN``, ``CROWN``, ...).
     :param compiled: False runs the numpy transform on every network (the reference the
         compiled kernel is tested against, and the benchmark's baseline).
     """
     rule = relaxation.compiled if compiled else None
-    most = LARGE_BATCH - 1 if relaxation.shares_lines else math.inf  # balls, see above
 
     def kernel(prepared: PreparedNet, x: LayerInput) -> tuple[np.ndarray, np.ndarray]:
-        if rule is not None and x.batch <= most and fits(prepared):
+        if rule is not None and faster(prepared, x.batch, relaxation.shares_lines):
             return two_hidden_bounds(prepared, x, rule)
         return _linear_bounds(prepared, x, relaxation)[-1]
 

@@ -22,7 +22,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from carrl.certify import CROWN, FAST_LIN, Ball, Relaxation, prepare
-from carrl.certify.fused import fits, two_hidden_bounds
+from carrl.certify.fused import faster, fits, two_hidden_bounds
 from carrl.certify.kernel import bound_arrays, layer_input
 from carrl.certify.linear import relaxation_kernel
 from carrl.certify.network import LARGE_BATCH, q_network
@@ -140,16 +140,21 @@ def test_only_two_hidden_layer_nets_and_named_rules_take_the_compiled_kernel():
         np.testing.assert_array_equal(got, want)
 
 
-def test_fast_lin_takes_the_compiled_kernel_below_a_large_batch_only():
-    """From LARGE_BATCH balls on, the transform's shared lines are faster (relaxation_kernel)."""
-    net = prepare(random_net(2, [3, 6, 6, 2]))
+@pytest.mark.parametrize("sizes, small, large", [
+    ([3, 6, 6, 2], ("fast-lin", "crown"), ("crown",)),  # large batches: CROWN only
+    ([3, 65, 64, 2], ("fast-lin", "crown"), ()),  # n_1 n_2 > NARROW_NET: small batches only
+    ([100, 600, 100, 2], (), ()),  # n_0 n_1 + n_1 n_2 > SMALL_NET: never
+])
+def test_the_compiled_kernel_runs_where_it_was_measured_faster(sizes, small, large):
+    """``fused.faster``, through ``relaxation_kernel``: bitwise the kernel it names."""
+    net = prepare(random_net(2, sizes))
     rng = np.random.default_rng(2)
-    for batch, compiled_runs in ((LARGE_BATCH - 1, True), (LARGE_BATCH, False)):
-        x = layer_input(net, Ball(rng.normal(size=(batch, 3)), 0.4))
+    for batch, compiled_for in ((LARGE_BATCH - 1, small), (LARGE_BATCH, large)):
+        x = layer_input(net, Ball(rng.normal(size=(batch, sizes[0])), 0.05))
         for relaxation in RELAXATIONS:
-            got = relaxation_kernel(relaxation)(net, x)
-            want = (two_hidden_bounds(net, x, relaxation.compiled)
-                    if compiled_runs or not relaxation.shares_lines
+            expected = relaxation.name in compiled_for
+            assert faster(net, batch, relaxation.shares_lines) == expected
+            want = (two_hidden_bounds(net, x, relaxation.compiled) if expected
                     else relaxation_kernel(relaxation, compiled=False)(net, x))
-            for a, b in zip(got, want, strict=True):
-                np.testing.assert_array_equal(a, b)
+            for got, w in zip(relaxation_kernel(relaxation)(net, x), want, strict=True):
+                np.testing.assert_array_equal(got, w)
