@@ -43,7 +43,7 @@ from carrl.certify.kernel import LayerInput, layer_overflow
 from carrl.certify.network import LARGE_BATCH, PreparedNet
 from carrl.io import cache_dir
 
-__all__ = ["NARROW_NET", "RULES", "SMALL_NET", "faster", "fits", "two_hidden_bounds"]
+__all__ = ["RULES", "SMALL_NET", "faster", "fits", "two_hidden_bounds"]
 
 RULES = ("chord", "adaptive")
 """The lower-slope rules the compiled kernel knows: Fast-Lin's ``alpha = D`` and CROWN's
@@ -81,13 +81,9 @@ def _inlined(function: Callable[..., Any]) -> Any:
 
 SMALL_NET = 100_000
 """The most weights in the first two layers (``n_0 n_1 + n_1 n_2``) for which the compiled kernel
-is the faster at small batches. Measured (float64): 25-256-256-5 (highway, 72k) at one ball, CROWN
-0.7 against 4.0 ms through the numpy transform; 400-1024-128-6 (MinAtar's conv net, 540k) 150
-against 17 ms, its per-ball loops over 400 moving inputs losing to the transform's products."""
-NARROW_NET = 64 * 64
-"""The most ``n_1 n_2`` for which CROWN's compiled kernel is the faster at large batches too.
-Measured: 11-64-64-11 at 1,024 balls, 19.8 against 21.9 ms (float32), 26.6 against 40.7 ms
-(float64); 25-256-256-5 at 16 and 256 balls, 20.0 against 15.9 and 263 against 234 ms."""
+was measured the faster. Float64, one ball, CROWN against the numpy transform: 25-256-256-5
+(highway, 72k weights) 0.60 against 2.88 ms; 400-1024-128-6 (MinAtar's conv net, 540k) 111
+against 16 ms, its per-ball loops over 400 moving inputs losing to the transform's products."""
 
 
 def fits(net: PreparedNet) -> bool:
@@ -101,11 +97,12 @@ def fits(net: PreparedNet) -> bool:
 def faster(net: PreparedNet, batch: int, shares_lines: bool) -> bool:
     """Whether the compiled kernel beats the numpy transform on ``batch`` balls of ``net``.
 
-    Where it has two hidden layers and at most ``SMALL_NET`` weights in them: below
-    ``LARGE_BATCH`` balls, where the transform runs row by row; from there on only where the
-    lower and upper bounds need lines of their own (CROWN) on a net of at most ``NARROW_NET``
-    hidden products, since there the transform bounds many balls in matrix products, and Fast-Lin
-    both sides with one ``A`` (11-64-64-11, float32, 1,024 balls: 9.9 ms against 15.6 ms compiled).
+    Where it has two hidden layers and at most ``SMALL_NET`` weights in them: for CROWN at every
+    batch (11-64-64-11, 1,024 balls: 16.0 against 25.1 ms in float32, 22.5 against 54.2 in
+    float64; 25-256-256-5, float64, 16 and 256 balls: 9.5 against 15.4 and 219 against 224 ms);
+    for Fast-Lin below ``LARGE_BATCH`` balls only. From there on the transform bounds both sides of
+    Fast-Lin with one ``A`` in matrix products over many balls (25-256-256-5, 256 balls: 100
+    against 167 ms compiled; 11-64-64-11, float32, 1,024: 14.8 against 15.5).
 
     :param net: the prepared network.
     :param batch: the number of balls.
@@ -114,9 +111,7 @@ def faster(net: PreparedNet, batch: int, shares_lines: bool) -> bool:
     if not fits(net):
         return False
     n0, n1, n2 = net.n_inputs, net.W[1].shape[0], net.W[2].shape[0]
-    if n0 * n1 + n1 * n2 > SMALL_NET:
-        return False
-    return batch < LARGE_BATCH or (not shares_lines and n1 * n2 <= NARROW_NET)
+    return n0 * n1 + n1 * n2 <= SMALL_NET and (batch < LARGE_BATCH or not shares_lines)
 
 
 def two_hidden_bounds(net: PreparedNet, x: LayerInput, rule: str) -> tuple[np.ndarray, np.ndarray]:
@@ -151,15 +146,16 @@ def _frozen(a: np.ndarray) -> np.ndarray:
 
 
 def _weights(net: PreparedNet) -> tuple[np.ndarray, ...]:
-    """The arrays the kernel reads, made once per snapshot: layers 2 and 3 transposed (rows over
-    their inputs), split by sign; layer 3's rows padded by zeros to a multiple of 8.
+    """The arrays the kernel reads, made once per snapshot: layer 2 transposed (rows over its
+    inputs), layer 3 as it is and transposed with its rows padded to a multiple of 8 (``_bounds``),
+    split by sign.
     """
     W2_T, W3 = net.W[2].T, net.W[3]
     padded = np.zeros((-(-len(W3) // 8) * 8, W3.shape[1]), W3.dtype)
     padded[: len(W3)] = W3
     W3_T = padded.T
-    arrays = (W2_T, np.minimum(W2_T, 0), np.maximum(W2_T, 0), net.b[2],
-              W3_T, np.minimum(W3_T, 0), np.maximum(W3_T, 0), np.abs(W3_T), net.b[3])
+    arrays = (W2_T, np.minimum(W2_T, 0), np.maximum(W2_T, 0), net.b[2], W3, np.minimum(W3, 0),
+              np.minimum(W3_T, 0), np.maximum(W3_T, 0), np.abs(W3_T), net.b[3])
     return tuple(_frozen(np.array(a)) for a in arrays)
 
 
@@ -204,16 +200,17 @@ def _norm_step(total: float, value: float, q: float) -> float:
 @_compiled
 def _bounds(w1_T: np.ndarray, z1: np.ndarray, radius1: np.ndarray, eps: np.ndarray, q: float,
             adaptive: bool, W2_T: np.ndarray, W2_neg_T: np.ndarray, W2_pos_T: np.ndarray,
-            b2: np.ndarray, W3_T: np.ndarray, W3_neg_T: np.ndarray, W3_pos_T: np.ndarray,
-            W3_abs_T: np.ndarray, b3: np.ndarray, out: np.ndarray) -> int:
+            b2: np.ndarray, W3: np.ndarray, W3_neg: np.ndarray, W3_neg_T: np.ndarray,
+            W3_pos_T: np.ndarray, W3_abs_T: np.ndarray, b3: np.ndarray, out: np.ndarray) -> int:
     """Fill ``out`` ``(B, 2 n_3)`` with ``[lower | upper]``; 0, or the layer that overflowed.
 
-    Layer 3's weights come transposed with their rows padded by zeros to ``P`` (a multiple of
-    8): every loop over the output's rows is then whole SIMD vectors.
+    Sums over a layer are inner loops over its neurons (SIMD reductions). Loops over the
+    output's rows are inner loops too where a row's terms are few (the open neurons): layer 3's
+    weights come for them transposed, their rows padded by zeros to ``P``, a multiple of 8.
     """
     batch, n1 = z1.shape
     n_moving = w1_T.shape[0]
-    n2, P = W3_T.shape
+    n2, P = W3_abs_T.shape
     n3 = len(b3)
     dtype = z1.dtype
     zero = dtype.type(0.0)  # a float64 constant would turn float32 arithmetic into float64
@@ -237,13 +234,13 @@ def _bounds(w1_T: np.ndarray, z1: np.ndarray, radius1: np.ndarray, eps: np.ndarr
     lo_norm = np.empty(n2, dtype)
     hi_norm = np.empty(n2, dtype)
     open2 = np.empty(n2, np.int64)  # layer-2 neurons whose upper line differs
-    A2_T = np.empty((n2, P), dtype)  # the output's lower rows' A^(2), transposed
+    A2 = np.empty((n3, n2), dtype)  # the output's lower rows' A^(2)
     delta_T = np.empty((n2, P), dtype)  # the upper rows' A^(2) minus the lower's, on open2
     A0 = np.empty((n_moving + 1, P), dtype)  # lower rows through alpha^(1): A^(2) Y
     A0_delta = np.empty((n_moving + 1, P), dtype)  # the upper rows': + delta Y
     A0_lo = np.empty((n_moving + 1, P), dtype)  # through the layer-1 neurons in ``signed``
     A0_hi = np.empty((n_moving + 1, P), dtype)
-    C = np.empty((n1, P), dtype)  # c^(1) = A^(2) W^(2) at the signed neurons, lower rows
+    C = np.zeros((n1, P), dtype)  # c^(1) = A^(2) W^(2) at the signed neurons, lower rows
     C_delta = np.empty((n1, P), dtype)  # the upper rows' minus the lower's
     C_lo = np.empty(P, dtype)
     C_hi = np.empty(P, dtype)
@@ -317,16 +314,18 @@ def _bounds(w1_T: np.ndarray, z1: np.ndarray, radius1: np.ndarray, eps: np.ndarr
                 n_open += 1
         # the output's lower rows A^(2) = W^(3) alpha^(2) + W^(3)- (D - alpha)^(2); the upper
         # rows' differ by |W^(3)| (D - alpha)^(2), on the open neurons only
-        bias[:] = 0.0
-        A0[:] = 0.0
-        for i in range(n2):
-            for r in range(P):
-                v = W3_T[i, r] * alpha2[i] + W3_neg_T[i, r] * gap2[i]
-                A2_T[i, r] = v
-                bias[r] += v * b2[i]
+        for r in range(n3):  # sums over layer 2 as reductions: the long loop innermost
+            total = zero
+            for i in range(n2):
+                v = W3[r, i] * alpha2[i] + W3_neg[r, i] * gap2[i]
+                A2[r, i] = v
+                total += v * b2[i]
+            bias[r] = total
             for m in range(n_moving + 1):
-                for r in range(P):
-                    A0[m, r] += A2_T[i, r] * Y[m, i]
+                total = zero
+                for i in range(n2):
+                    total += A2[r, i] * Y[m, i]
+                A0[m, r] = total
         bias_delta[:] = 0.0
         h2_lo[:] = 0.0
         h2_hi[:] = 0.0
@@ -343,13 +342,13 @@ def _bounds(w1_T: np.ndarray, z1: np.ndarray, radius1: np.ndarray, eps: np.ndarr
                 for r in range(P):
                     A0_delta[m, r] += delta_T[t, r] * Y[m, i]
         # c^(1) = A^(2) W^(2), needed at the signed layer-1 neurons only
-        C[:n_signed] = 0.0
+        for t in range(n_signed):
+            for r in range(n3):
+                total = zero
+                for i in range(n2):
+                    total += A2[r, i] * W2_T[signed[t], i]
+                C[t, r] = total
         C_delta[:n_signed] = 0.0
-        for i in range(n2):
-            for t in range(n_signed):
-                w = W2_T[signed[t], i]
-                for r in range(P):
-                    C[t, r] += A2_T[i, r] * w
         for t2 in range(n_open):
             for t in range(n_signed):
                 w = W2_T[signed[t], open2[t2]]

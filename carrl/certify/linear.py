@@ -435,8 +435,8 @@ def relaxation_kernel(relaxation: Relaxation, compiled: bool = True) -> Kernel:
     Networks with two hidden layers (every shipped one) take the compiled kernel
     (``carrl.certify.fused``), which computes the same bounds in another order, where the
     relaxation names its rule there (``Relaxation.compiled``) and the kernel was measured the
-    faster (``carrl.certify.fused.faster``: small nets at small batches, and CROWN on nets like
-    the collision-avoidance one at every batch; ``benchmarks/bench_bounds.py`` times both).
+    faster (``carrl.certify.fused.faster``: CROWN at every batch, Fast-Lin at small batches, on
+    all but large nets such as MinAtar's; ``benchmarks/bench_bounds.py`` times both).
 
     :param relaxation: the ReLU relaxation (``FAST_LIN``, ``CROWN``, ...).
     :param compiled: False runs the numpy transform on every network (the reference the

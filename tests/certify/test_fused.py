@@ -142,7 +142,6 @@ def test_only_two_hidden_layer_nets_and_named_rules_take_the_compiled_kernel():
 
 @pytest.mark.parametrize("sizes, small, large", [
     ([3, 6, 6, 2], ("fast-lin", "crown"), ("crown",)),  # large batches: CROWN only
-    ([3, 65, 64, 2], ("fast-lin", "crown"), ()),  # n_1 n_2 > NARROW_NET: small batches only
     ([100, 600, 100, 2], (), ()),  # n_0 n_1 + n_1 n_2 > SMALL_NET: never
 ])
 def test_the_compiled_kernel_runs_where_it_was_measured_faster(sizes, small, large):
