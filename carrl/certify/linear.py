@@ -52,8 +52,9 @@ class Relaxation:
     ``lower_slope(l, u, D)`` returns ``alpha`` (any value in [0, 1] is sound); ``shares_lines``
     says ``alpha = D`` everywhere, so the lower and upper bounds of a row share one ``A`` (the
     kernel then bounds the rows of ``W^(k)`` both ways at once). ``compiled`` names the same rule
-    in ``carrl.certify.fused.RULES``, whose compiled kernel then bounds the networks with two
-    hidden layers; None for a rule only ``lower_slope`` states (the numpy transform runs it).
+    in ``carrl.certify.fused.RULES``, whose compiled kernel then bounds networks with two hidden
+    layers where it is the faster (``fused.faster``); None for a rule only ``lower_slope`` states
+    (the numpy transform runs it).
     """
 
     name: str

@@ -6,7 +6,8 @@ the margin of each other on any CPU. The comparisons run in float64: a CROWN slo
 near tie (``u + l`` within a rounding of 0) may fall the other way in another order, which is
 sound (any slope in [0, 1] is) but moves a bound by more than the margin; in float64 no drawn
 problem comes near such a tie. Soundness itself (sampling, attacks, the MILP) is tested on every
-technique in ``test_bounds`` and ``test_exact``, whose two-hidden-layer nets take this kernel.
+technique in ``test_bounds`` and ``test_exact``, whose two-hidden-layer nets take this kernel
+where ``fused.faster`` picks it.
 """
 
 from __future__ import annotations
