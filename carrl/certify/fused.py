@@ -182,9 +182,21 @@ def _relax(lower: np.ndarray, upper: np.ndarray, adaptive: bool, alpha: np.ndarr
 
 
 @_inlined
-def _finite(lower: float, upper: float, width: float) -> bool:
-    """The check of ``linear._relax``: the lines are sound only on finite bounds."""
-    return width < math.inf and lower == lower and upper == upper
+def _relax_layer(lower: np.ndarray, upper: np.ndarray, adaptive: bool, alpha: np.ndarray,
+                 gap: np.ndarray, dl: np.ndarray, width: np.ndarray, differ: np.ndarray) -> int:
+    """``_relax``, then its overflow check, then ``differ``: the neurons whose two lines differ
+    (``D - alpha`` or ``D l`` not 0). Returns their count, or -1 where a bound is not finite
+    (the lines would be unsound, as ``linear._relax`` says).
+    """
+    _relax(lower, upper, adaptive, alpha, gap, dl, width)
+    count = 0
+    for j in range(len(lower)):
+        if not (width[j] < math.inf and lower[j] == lower[j] and upper[j] == upper[j]):
+            return -1
+        if gap[j] != 0.0 or dl[j] != 0.0:
+            differ[count] = j
+            count += 1
+    return count
 
 
 @_inlined
@@ -195,6 +207,12 @@ def _norm_step(total: float, value: float, q: float) -> float:
     if q == 2.0:
         return total + value * value
     return max(total, abs(value))
+
+
+@_inlined
+def _norm_total(total: float, q: float) -> float:
+    """``||eps o a||_q`` from the ``_norm_step`` of every input."""
+    return np.sqrt(total) if q == 2.0 else total
 
 
 @_compiled
@@ -254,21 +272,17 @@ def _bounds(w1_T: np.ndarray, z1: np.ndarray, radius1: np.ndarray, eps: np.ndarr
     for b in range(batch):
         rb = b if radius_rows > 1 else 0
         eb = b if eps_rows > 1 else 0
-        n_sloped = 0
-        n_signed = 0
         for j in range(n1):
             lower1[j] = z1[b, j] - radius1[rb, j]
             upper1[j] = z1[b, j] + radius1[rb, j]
-        _relax(lower1, upper1, adaptive, alpha1, gap1, dl1, width1)
+        n_signed = _relax_layer(lower1, upper1, adaptive, alpha1, gap1, dl1, width1, signed)
+        if n_signed < 0:
+            return 1
+        n_sloped = 0
         for j in range(n1):
-            if not _finite(lower1[j], upper1[j], width1[j]):
-                return 1
             if alpha1[j] != 0.0:
                 sloped[n_sloped] = j
                 n_sloped += 1
-            if gap1[j] != 0.0 or dl1[j] != 0.0:
-                signed[n_signed] = j
-                n_signed += 1
         Y[:] = 0.0
         for t in range(n_sloped):
             j = sloped[t]
@@ -298,20 +312,14 @@ def _bounds(w1_T: np.ndarray, z1: np.ndarray, radius1: np.ndarray, eps: np.ndarr
                 lo_norm[i] = _norm_step(lo_norm[i], e * (Y[m, i] + lo_part[m, i]), q)
                 hi_norm[i] = _norm_step(hi_norm[i], e * (Y[m, i] + hi_part[m, i]), q)
         for i in range(n2):
-            if q == 2.0:
-                lo_norm[i] = np.sqrt(lo_norm[i])
-                hi_norm[i] = np.sqrt(hi_norm[i])
             shared = b2[i] + Y[n_moving, i]
-            lower2[i] = shared + (lo_part[n_moving, i] + lo_part[n_moving + 1, i]) - lo_norm[i]
-            upper2[i] = shared + (hi_part[n_moving, i] + hi_part[n_moving + 1, i]) + hi_norm[i]
-        _relax(lower2, upper2, adaptive, alpha2, gap2, dl2, width2)
-        n_open = 0
-        for i in range(n2):
-            if not _finite(lower2[i], upper2[i], width2[i]):
-                return 2
-            if gap2[i] != 0.0 or dl2[i] != 0.0:
-                open2[n_open] = i
-                n_open += 1
+            lower2[i] = (shared + (lo_part[n_moving, i] + lo_part[n_moving + 1, i])
+                         - _norm_total(lo_norm[i], q))
+            upper2[i] = (shared + (hi_part[n_moving, i] + hi_part[n_moving + 1, i])
+                         + _norm_total(hi_norm[i], q))
+        n_open = _relax_layer(lower2, upper2, adaptive, alpha2, gap2, dl2, width2, open2)
+        if n_open < 0:
+            return 2
         # the output's lower rows A^(2) = W^(3) alpha^(2) + W^(3)- (D - alpha)^(2); the upper
         # rows' differ by |W^(3)| (D - alpha)^(2), on the open neurons only
         for r in range(n3):  # sums over layer 2 as reductions: the long loop innermost
@@ -378,13 +386,10 @@ def _bounds(w1_T: np.ndarray, z1: np.ndarray, radius1: np.ndarray, eps: np.ndarr
                 lo_norm_r = _norm_step(lo_norm_r, eps[eb, m] * (A0[m, r] + A0_lo[m, r]), q)
                 hi_norm_r = _norm_step(
                     hi_norm_r, eps[eb, m] * ((A0[m, r] + A0_delta[m, r]) + A0_hi[m, r]), q)
-            if q == 2.0:
-                lo_norm_r = np.sqrt(lo_norm_r)
-                hi_norm_r = np.sqrt(hi_norm_r)
             lo_center = (b3[r] + (bias[r] - h2_lo[r]) - h1_lo[r]
                          + (A0[n_moving, r] + A0_lo[n_moving, r]))
             hi_center = (b3[r] + ((bias[r] + bias_delta[r]) - h2_hi[r]) - h1_hi[r]
                          + ((A0[n_moving, r] + A0_delta[n_moving, r]) + A0_hi[n_moving, r]))
-            out[b, r] = lo_center - lo_norm_r
-            out[b, n3 + r] = hi_center + hi_norm_r
+            out[b, r] = lo_center - _norm_total(lo_norm_r, q)
+            out[b, n3 + r] = hi_center + _norm_total(hi_norm_r, q)
     return 0

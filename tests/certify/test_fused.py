@@ -50,7 +50,8 @@ def both_kernels(net, ball: Ball, relaxation: Relaxation):
 
 
 def assert_within_twice_the_margin(compiled, transform) -> None:
-    np.testing.assert_array_equal(compiled[2], transform[2])  # the margin does not depend on it
+    # the margin is rounding_margin(net, ball) in both, not the kernel's: one computation, bitwise
+    np.testing.assert_array_equal(compiled[2], transform[2])
     allowed = 2 * compiled[2][:, None]
     for mine, theirs in zip(compiled[:2], transform[:2], strict=True):
         assert np.all(np.abs(mine - theirs) <= allowed), np.abs(mine - theirs).max()
@@ -133,7 +134,8 @@ def test_only_two_hidden_layer_nets_and_named_rules_take_the_compiled_kernel():
         two_hidden_bounds(prepare(net), layer_input(prepare(net), ball), "steep")
     with pytest.raises(ValueError, match="names no rule of the compiled kernel"):
         Relaxation("mine", "Mine", CROWN.lower_slope, compiled="steep")
-    # a rule the compiled kernel does not know runs the numpy transform: bitwise equal to it
+    # a rule the compiled kernel does not know runs the numpy transform: bitwise equal to it (the
+    # same code on the same arrays in one process, on any CPU)
     mine = Relaxation("mine", "Mine", CROWN.lower_slope)
     prepared, x = prepare(net), layer_input(prepare(net), ball)
     for got, want in zip(relaxation_kernel(mine)(prepared, x),
@@ -146,7 +148,8 @@ def test_only_two_hidden_layer_nets_and_named_rules_take_the_compiled_kernel():
     ([100, 600, 100, 2], (), ()),  # n_0 n_1 + n_1 n_2 > SMALL_NET: never
 ])
 def test_the_compiled_kernel_runs_where_it_was_measured_faster(sizes, small, large):
-    """``fused.faster``, through ``relaxation_kernel``: bitwise the kernel it names."""
+    """``fused.faster``, through ``relaxation_kernel``: bitwise the kernel it names (the same code
+    on the same arrays in one process, so equal on any CPU)."""
     net = prepare(random_net(2, sizes))
     rng = np.random.default_rng(2)
     for batch, compiled_for in ((LARGE_BATCH - 1, small), (LARGE_BATCH, large)):
